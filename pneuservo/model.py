@@ -1,0 +1,152 @@
+"""The paper's linear model (control.md section 2) and the Lyapunov conditions of sections 3-4.
+
+    x(s) = K1/(A s^3 + B s^2 + C s) u(s) - K2/(A s^3 + B s^2 + C s) Fw(s)      (eqs 15-19)
+
+u is the signed regulator pressure [Pa gauge], Fw the lumped disturbance force [N] (positive
+opposes extension), x the piston position [m].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from pneuservo.config.typed import Invalid, spec
+
+P_ATM = 101325.0  # Pa
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """Geometry and moving mass of a double-acting cylinder (SI)."""
+
+    bore: float = spec(0.032, gt=0, le=1.0, unit="m", doc="piston diameter")
+    rod: float = spec(0.012, ge=0, unit="m", doc="rod diameter (chamber 2 side)")
+    stroke: float = spec(0.300, gt=0, le=10.0, unit="m")
+    dead_volume_1: float = spec(5e-6, ge=0, unit="m^3", doc="chamber 1 volume at x = 0")
+    dead_volume_2: float = spec(5e-6, ge=0, unit="m^3", doc="chamber 2 volume at x = L")
+    mass: float = spec(1.0, gt=0, unit="kg", doc="moving mass (piston, rod, load)")
+
+    def check(self) -> None:
+        if self.rod >= self.bore:
+            raise Invalid("rod", f"rod diameter {self.rod} m must be smaller than the bore {self.bore} m")
+
+    @property
+    def S1(self) -> float:
+        """Piston area, chamber 1 [m^2]."""
+        return math.pi * self.bore**2 / 4
+
+    @property
+    def S2(self) -> float:
+        """Annulus area, chamber 2 [m^2]."""
+        return math.pi * (self.bore**2 - self.rod**2) / 4
+
+    def volumes(self, x: float) -> tuple[float, float]:
+        """Chamber volumes [m^3] at piston position x [m] (plant.md)."""
+        return self.dead_volume_1 + self.S1 * x, self.dead_volume_2 + self.S2 * (self.stroke - x)
+
+
+@dataclass(frozen=True)
+class Physical:
+    """Physical parameters from which A, B, C, K1, K2 are derived (eqs 14-16)."""
+
+    cylinder: Cylinder = field(default_factory=Cylinder)
+    K_v: float = spec(40.0, ge=0, unit="N s/m", doc="viscous friction coefficient")
+    p10: float = spec(3e5, gt=0, unit="Pa abs", doc="chamber 1 pressure at the operating point")
+    K_Ca: float = spec(5e-8, gt=0, unit="kg/(s Pa)", doc="flow-pressure coefficient, chamber 1")
+    K_Cb: float = spec(5e-8, gt=0, unit="kg/(s Pa)", doc="flow-pressure coefficient, chamber 2")
+    T0: float = spec(293.0, gt=0, unit="K")
+    R: float = spec(287.0, gt=0, unit="J/(kg K)")
+    k: float = spec(1.4, ge=1.0, le=1.67, doc="ratio of specific heats")
+
+    def coefficients(self) -> "Coefficients":
+        """Derive the model at mid stroke, with control.md's erratum on K2."""
+        cyl = self.cylinder
+        S1 = cyl.S1
+        n = cyl.S2 / S1
+        V10, V20 = cyl.volumes(cyl.stroke / 2)
+        r = V20 / V10
+        RTk = self.R * self.T0 * self.k
+        return Coefficients(
+            A=cyl.mass * V10 * r,
+            B=self.K_Ca * RTk * cyl.mass * r + self.K_v * V10 * r,
+            C=S1**2 * self.p10 * self.k * (r + n) + self.K_Ca * self.K_v * RTk * r,  # eq 14
+            K1=S1 * RTk * (self.K_Cb + self.K_Ca * r),  # eq 15
+            # Erratum: eq 16 prints R T0 k r, which lacks the flow coefficient.
+            K2=self.K_Ca * RTk * r,
+        )
+
+
+@dataclass(frozen=True)
+class Coefficients:
+    """A, B, C, K1, K2 of eq 18-19, in SI."""
+
+    A: float = spec(1.087e-4, gt=0)
+    B: float = spec(9.44e-3, gt=0)
+    C: float = spec(0.672, gt=0)
+    K1: float = spec(8.83e-6, gt=0)
+    K2: float = spec(5.09e-3, ge=0)
+
+    @property
+    def lam(self) -> float:
+        """lambda = K1/A, the control gain of x3' (eq 27)."""
+        return self.K1 / self.A
+
+    @property
+    def natural_frequency(self) -> float:
+        """sqrt(C/A) [rad/s]."""
+        return math.sqrt(self.C / self.A)
+
+    @property
+    def damping(self) -> float:
+        """B / (2 sqrt(A C))."""
+        return self.B / (2 * math.sqrt(self.A * self.C))
+
+    @property
+    def velocity_gain(self) -> float:
+        """K1/C [m/s per Pa]: the steady velocity under a constant u."""
+        return self.K1 / self.C
+
+    def scaled(self, **factors: float) -> "Coefficients":
+        """A copy with each named coefficient multiplied by its factor (model error)."""
+        values = {name: getattr(self, name) * factors.get(name, 1.0) for name in ("A", "B", "C", "K1", "K2")}
+        return Coefficients(**values)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One Lyapunov sufficient condition: its text, whether it holds, and by what margin."""
+
+    text: str
+    holds: bool
+    margin: float
+
+
+def lyapunov_conditions(
+    kind: str, k1: float, k2: float, k3: float, tau2: float, tau3: float, b: float | None = None
+) -> tuple[float, list[Condition]]:
+    """The sufficient conditions of eq 38-39 (DSC) or eq 47-48 (MDSC, mu = 1).
+
+    ``b`` (``c`` for MDSC) defaults to the largest value the surface gains admit. The
+    filter conditions involve M_i, the unknown bound of phi_i, so each is reported as the
+    largest M_i the chosen tau_i tolerates; it holds when that bound is positive.
+    They are conservative: report them, never refuse gains on them.
+    """
+    if kind == "mdsc":
+        base = (2.0, 9 / 4, 1 / 4, 1 / 4)
+        labels = ("k1 >= 2 + c", "k2 >= 9/4 + c", "k3 >= 1/4 + c")
+        filt = "1/tau{i} >= M{i}^2/(2 mu) + 1/4 + c"
+    else:
+        base = (1.0, 3 / 2, 1 / 2, 1 / 2)
+        labels = ("k1 >= 1 + b", "k2 >= 3/2 + b", "k3 >= 1/2 + b")
+        filt = "1/tau{i} >= M{i}^2/2 + 1/2 + b"
+    if b is None:
+        b = max(min(k1 - base[0], k2 - base[1], k3 - base[2]), 0.0)
+    conds = [Condition(f"{text}  ({name} = {k:g})", k >= c0 + b and b > 0, k - c0 - b)
+             for text, name, k, c0 in zip(labels, ("k1", "k2", "k3"), (k1, k2, k3), base[:3])]
+    for i, tau in ((2, tau2), (3, tau3)):
+        room = 1.0 / tau - base[3] - b
+        m_max = math.sqrt(2 * room) if room > 0 else 0.0
+        conds.append(Condition(f"{filt.format(i=i)}  (tau{i} = {tau:g} s: holds for M{i} <= {m_max:.4g})",
+                               room > 0 and b > 0, room))
+    return b, conds

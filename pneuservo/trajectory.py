@@ -1,0 +1,1 @@
+"""Reference trajectories: x_d(t) and the derivatives the control laws need."""
