@@ -79,13 +79,13 @@ class Physical:
 
 @dataclass(frozen=True)
 class Coefficients:
-    """A, B, C, K1, K2 of eq 18-19, in SI."""
+    """A, B, C, K1, K2 of eq 18-19, in SI. All five are required: a partly given model is refused."""
 
-    A: float = spec(1.087e-4, gt=0)
-    B: float = spec(9.44e-3, gt=0)
-    C: float = spec(0.672, gt=0)
-    K1: float = spec(8.83e-6, gt=0)
-    K2: float = spec(5.09e-3, ge=0)
+    A: float = spec(gt=0)
+    B: float = spec(gt=0)
+    C: float = spec(gt=0)
+    K1: float = spec(gt=0)
+    K2: float = spec(ge=0)
 
     @property
     def lam(self) -> float:

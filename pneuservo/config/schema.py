@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from hal.config import RigConfig
 from pneuservo.config.typed import Invalid, spec
 from pneuservo.control.base import OutputLimits
 from pneuservo.control.dsc import DSCGains
@@ -81,6 +82,7 @@ class Config:
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    rig: RigConfig = field(default_factory=RigConfig)
 
     def check(self) -> None:
         dt = self.loop.period

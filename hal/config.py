@@ -1,0 +1,96 @@
+"""Config sections of the rig: which backend, its link, and the devices' calibrations."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from pneuservo.config.typed import Invalid, spec
+
+
+@dataclass(frozen=True)
+class CanConfig:
+    """A python-can bus (passed to can.Bus(**...)) and the protocol's IDs."""
+
+    interface: str = "virtual"
+    channel: str = "pneuservo"
+    options: dict[str, Any] = field(default_factory=dict)  # extra can.Bus kwargs, e.g. bitrate
+    base_id: int = spec(0x100, ge=0, le=0x7FF, doc="first arbitration ID of the protocol")
+    node_id: int = spec(1, ge=0, le=15, doc="this rig's node; added to every ID")
+    log_file: str = spec("", doc="record the bus to this python-can log (.log/.asc/.blf); empty = off")
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    """A serial link opened with pyserial's serial_for_url (device path, loop://, pty path)."""
+
+    url: str = "loop://"
+    baudrate: int = spec(1_000_000, gt=0)
+
+
+@dataclass(frozen=True)
+class RegulatorConfig:
+    """Proportional pressure regulator: linear calibration voltage <-> gauge pressure, clamped."""
+
+    v_min: float = spec(0.0, unit="V")
+    v_max: float = spec(10.0, unit="V")
+    p_min: float = spec(0.0, ge=0, unit="Pa gauge")
+    p_max: float = spec(6e5, gt=0, unit="Pa gauge")
+
+    def check(self) -> None:
+        if self.v_max <= self.v_min:
+            raise Invalid("v_max", "must be greater than v_min")
+        if self.p_max <= self.p_min:
+            raise Invalid("p_max", "must be greater than p_min")
+
+
+@dataclass(frozen=True)
+class ValveConfig:
+    """5/2 valve: the position it takes when safe, and the hysteresis of u around 0."""
+
+    safe: Literal["A", "B"] = "B"
+    hysteresis: float = spec(2000.0, ge=0, unit="Pa")
+
+
+@dataclass(frozen=True)
+class PositionConfig:
+    """Position sensor: x = scale * reading + offset, valid inside [x_min, x_max]."""
+
+    scale: float = spec(1.0, gt=0, doc="correction factor on the DSP's reading")
+    offset: float = spec(0.0, unit="m")
+    x_min: float = spec(-0.002, unit="m", doc="readings below are a sensor fault")
+    x_max: float = spec(0.302, unit="m", doc="readings above are a sensor fault")
+
+    def check(self) -> None:
+        if self.x_max <= self.x_min:
+            raise Invalid("x_max", "must be greater than x_min")
+
+
+@dataclass(frozen=True)
+class PressureConfig:
+    """Chamber pressure sensors: p = scale * reading + offset [Pa abs], valid inside [p_min, p_max]."""
+
+    scale: float = spec(1.0, gt=0)
+    offset: float = spec(0.0, unit="Pa")
+    p_min: float = spec(5e4, ge=0, unit="Pa abs", doc="readings below are a sensor fault")
+    p_max: float = spec(1.2e6, gt=0, unit="Pa abs", doc="readings above are a sensor fault")
+
+    def check(self) -> None:
+        if self.p_max <= self.p_min:
+            raise Invalid("p_max", "must be greater than p_min")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    backend: Literal["sim", "can", "serial"] = "sim"
+    can: CanConfig = field(default_factory=CanConfig)
+    serial: SerialConfig = field(default_factory=SerialConfig)
+    regulator: RegulatorConfig = field(default_factory=RegulatorConfig)
+    valve: ValveConfig = field(default_factory=ValveConfig)
+    position: PositionConfig = field(default_factory=PositionConfig)
+    pressure: PressureConfig = field(default_factory=PressureConfig)
+    watchdog_timeout: float = spec(0.05, gt=0, le=10, unit="s", doc="DSP puts outputs safe after this")
+    sensor_timeout: float = spec(0.02, gt=0, le=10, unit="s",
+                                 doc="the rig goes safe and raises when no sensor frame came for this long")
+    status_period: float = spec(0.1, gt=0, le=10, unit="s", doc="heartbeat and status period, both ways")
+    reboot_time: float = spec(0.05, ge=0, le=10, unit="s", doc="emulated DSP: time spent in BOOT after a reboot")

@@ -1,0 +1,40 @@
+"""Validate a config file and print the derived model and the Lyapunov conditions.
+
+Exits non-zero on an invalid file, with one line naming the file, the key and the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from pneuservo import config as config_mod
+from pneuservo.model import lyapunov_conditions
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", nargs="?", help="config file (default: the packaged default)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY.PATH=VALUE")
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.file, args.overrides)
+    c = cfg.plant_model.resolved()
+    source = "coefficients" if cfg.plant_model.coefficients is not None else "physical parameters"
+    print(f"{args.file or config_mod.DEFAULT_CONFIG}: valid")
+    print(f"plant model (from {source}): x = K1/(A s^3 + B s^2 + C s) u - K2/(A s^3 + B s^2 + C s) Fw")
+    print(f"  A  = {c.A:.4g}   B = {c.B:.4g}   C = {c.C:.4g}   K1 = {c.K1:.4g}   K2 = {c.K2:.4g}")
+    wn = c.natural_frequency
+    print(f"  natural frequency sqrt(C/A) = {wn:.2f} rad/s ({wn / (2 * math.pi):.2f} Hz), damping {c.damping:.3f}")
+    print(f"  velocity gain K1/C = {c.velocity_gain * 1e5:.3f} m/s per bar, lambda = K1/A = {c.lam:.4g}")
+    print(f"controller: {cfg.controller.kind}, loop period {cfg.loop.period * 1e3:g} ms")
+    for kind, label in (("dsc", "DSC, eqs 38-39"), ("mdsc", "MDSC, eqs 47-48, mu = 1")):
+        g = cfg.controller.gains(kind)
+        b, conds = lyapunov_conditions(kind, g.k1, g.k2, g.k3, g.tau2, g.tau3)
+        name = "c" if kind == "mdsc" else "b"
+        held = sum(cd.holds for cd in conds)
+        print(f"Lyapunov sufficient conditions ({label}), {name} = {b:g}: {held}/{len(conds)} hold")
+        for cd in conds:
+            print(f"  [{'x' if cd.holds else ' '}] {cd.text}")
+    print("(sufficient, conservative conditions: reported, never enforced)")
+    return 0

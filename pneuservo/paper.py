@@ -1,0 +1,146 @@
+"""The paper's experiments (control.md section 6) as scenarios, and the claims checked on them.
+
+Each figure is a set of cases (a trajectory, a disturbance, a model error) played by several
+controllers, on both plants and both kinds of feedback. The claims of the control-core issue
+are evaluated on the same runs, so the report and the tests say the same thing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pneuservo.sim import Scenario
+
+FW_PAPER = "sine:offset=5,amplitude=5,frequency=2.5"  # Fw = 5 + 5 sin(5 pi t) N
+PLANTS = ("linear", "nonlinear")
+FEEDBACKS = ("ideal", "estimated")
+BASE = ("pid", "dsc", "mdsc")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One panel of a figure: what every controller of the figure is asked to do."""
+
+    label: str
+    trajectory: str
+    duration: float = 1.0
+    disturbance: str | None = None
+    noise: float | None = None
+    overrides: tuple[tuple[str, object], ...] = ()
+    eval_from: float | None = None  # RMS window start; None: the second half
+
+
+@dataclass(frozen=True)
+class Figure:
+    key: str
+    title: str
+    cases: tuple[Case, ...]
+    controllers: tuple[str, ...] = BASE
+
+
+FIGURES = (
+    Figure("fig3", "Fig. 3: 10 cm sine tracking", (
+        Case("sine 1.6 Hz", "sine:amplitude=0.1,frequency=1.6"),
+        Case("sine 5 Hz", "sine:amplitude=0.1,frequency=5"),
+    )),
+    Figure("fig4", "Fig. 4: step and ramp", (
+        Case("step 5 cm", "step:height=0.05,time=0", duration=1.5),
+        Case("ramp 0.1 m/s", "ramp:slope=0.1,time=0"),
+    )),
+    Figure("fig5", "Fig. 5: force disturbance Fw = 5 + 5 sin(5 pi t) N", (
+        Case("step 5 cm + Fw", "step:height=0.05,time=0", duration=1.5, disturbance=FW_PAPER),
+        Case("sine 5 Hz + Fw", "sine:amplitude=0.1,frequency=5", disturbance=FW_PAPER),
+    )),
+    Figure("fig6", "Fig. 6: noise on the position feedback (0.1 mm RMS)", (
+        Case("step 5 cm + noise", "step:height=0.05,time=0", duration=1.5, noise=1e-4),
+        Case("sine 1.6 Hz + noise", "sine:amplitude=0.1,frequency=1.6", noise=1e-4),
+    )),
+    Figure("fig7", "Fig. 7: against the fuzzy fractional-order PID", (
+        Case("ramp 0.1 m/s", "ramp:slope=0.1,time=0"),
+        Case("sine 2 Hz", "sine:amplitude=0.1,frequency=2"),
+    ), controllers=("pid", "dsc", "mdsc", "ffopid")),
+    Figure("model", "Model error: the plant's K1 40 % below the model's", (
+        Case("sine 5 Hz, K1 -40 %", "sine:amplitude=0.1,frequency=5",
+             overrides=(("simulator.linear.mismatch.K1", 0.6),)),
+    ), controllers=("dsc", "mdsc")),
+    Figure("fig10", "Fig. 10: position step (the rig experiment)", (
+        Case("step 50 mm", "step:height=0.05,time=0.1", duration=1.5),
+        Case("sine 1 Hz 50 mm", "sine:amplitude=0.05,frequency=1", duration=2.0),
+    )),
+    Figure("fig11", "Fig. 11: force impulse in steady state", (
+        Case("impulse 50 N x 20 ms", "step:height=0.05,time=0.1", duration=2.0,
+             disturbance="impulse:magnitude=50,time=1.0,width=0.02", eval_from=1.0),
+    ), controllers=("dsc", "mdsc")),
+)
+
+
+@dataclass(frozen=True)
+class Job:
+    figure: str
+    case: Case
+    scenario: Scenario
+
+
+def jobs(figures=FIGURES, plants=PLANTS, feedbacks=FEEDBACKS) -> list[Job]:
+    """Every (figure, case, controller, plant, feedback) run of the report."""
+    out = []
+    for fig in figures:
+        for case in fig.cases:
+            for plant in plants:
+                for feedback in feedbacks:
+                    for ctrl in fig.controllers:
+                        s = Scenario(controller=ctrl, plant=plant, feedback=feedback, trajectory=case.trajectory,
+                                     disturbance=case.disturbance, noise=case.noise, duration=case.duration,
+                                     overrides=case.overrides)
+                        out.append(Job(fig.key, case, s))
+    return out
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim of the issue: a measured value against a bound (value <= bound, or >= when 'at_least')."""
+
+    text: str
+    value: float
+    bound: float
+    at_least: bool = False
+
+    @property
+    def holds(self) -> bool:
+        return self.value >= self.bound if self.at_least else self.value <= self.bound
+
+
+def claims(table: dict[tuple[str, str, str, str, str], dict]) -> list[Claim]:
+    """The control-core issue's floors, from metrics keyed (figure, case, controller, plant, feedback)."""
+
+    def m(fig, case, ctrl, plant="linear", fb="ideal"):
+        return table[(fig, case, ctrl, plant, fb)]
+
+    out = [
+        Claim("linear, DSC, 10 cm sine 1.6 Hz: RMS error [mm] (2nd half-second)",
+              m("fig3", "sine 1.6 Hz", "dsc")["rms_error"] * 1e3, 1.0),
+        Claim("linear, DSC, 10 cm sine 5 Hz: RMS error [mm]", m("fig3", "sine 5 Hz", "dsc")["rms_error"] * 1e3, 3.0),
+        Claim("linear, 5 Hz sine: PID RMS / DSC RMS",
+              m("fig3", "sine 5 Hz", "pid")["rms_error"] / m("fig3", "sine 5 Hz", "dsc")["rms_error"], 5.0, True),
+        Claim("linear, 5 cm step under Fw: MDSC / DSC steady-state error",
+              m("fig5", "step 5 cm + Fw", "mdsc")["steady_state_error"]
+              / m("fig5", "step 5 cm + Fw", "dsc")["steady_state_error"], 0.2),
+        Claim("linear, K1 40 % low, 5 Hz sine: MDSC RMS / DSC RMS",
+              m("model", "sine 5 Hz, K1 -40 %", "mdsc")["rms_error"]
+              / m("model", "sine 5 Hz, K1 -40 %", "dsc")["rms_error"], 0.5),
+    ]
+    step = m("fig10", "step 50 mm", "mdsc", "nonlinear", "estimated")
+    sine = m("fig10", "sine 1 Hz 50 mm", "mdsc", "nonlinear", "estimated")
+    pid_step = m("fig10", "step 50 mm", "pid", "nonlinear", "estimated")
+    pid_sine = m("fig10", "sine 1 Hz 50 mm", "pid", "nonlinear", "estimated")
+    out += [
+        Claim("nonlinear, estimated, MDSC, 50 mm step: overshoot [%]", step["overshoot"] * 100, 2.0),
+        Claim("nonlinear, estimated, MDSC, 50 mm step: 2 % settling time [s]", step["settling_time"], 0.5),
+        Claim("nonlinear, estimated, MDSC, 50 mm step: steady-state error [mm]", step["steady_state_error"] * 1e3, 0.1),
+        Claim("nonlinear, estimated, MDSC, 1 Hz 50 mm sine: RMS error [mm]", sine["rms_error"] * 1e3, 1.0),
+        Claim("nonlinear, estimated, 50 mm step: PID / MDSC steady-state error",
+              pid_step["steady_state_error"] / step["steady_state_error"], 1.0, True),
+        Claim("nonlinear, estimated, 1 Hz sine: PID / MDSC RMS error",
+              pid_sine["rms_error"] / sine["rms_error"], 1.0, True),
+    ]
+    return out
