@@ -1,0 +1,165 @@
+"""The HAL's cost per control cycle: codecs and bus calls, median and p99 in microseconds.
+
+A benchmark, not a test: it measures this machine (a shared one gives noisy p99s).
+
+    python benchmarks/hal_cost.py               # codecs, serial framing, virtual bus, udp_multicast
+    python benchmarks/hal_cost.py --no-udp      # skip udp_multicast (it needs a network namespace)
+
+udp_multicast runs in a private network namespace (hal.bench.netns.NetNs, needs root or user
+namespaces): the script re-runs itself inside it with ``--udp-only``. Results are printed
+as a table and written to benchmarks/hal_cost.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+from hal.config import CanConfig
+from hal.drivers.can_link import CanLink
+from hal.messages import CommandFrame, SensorFrame, Status, Valve
+from hal.protocol.can_codec import CanCodec, load_db
+from hal.protocol.serial_codec import SerialCodec
+
+OUT = Path(__file__).with_name("hal_cost.json")
+Row = dict[str, float | int | str]
+
+
+def timed(name: str, n: int, call: Callable[[int], object], setup: Callable[[int], object] | None = None) -> Row:
+    """Time ``call(i)`` alone, once per i; ``setup(i)`` runs before it, untimed."""
+    clock = time.perf_counter_ns
+    samples = []
+    for i in range(n):
+        if setup is not None:
+            setup(i)
+        t0 = clock()
+        call(i)
+        samples.append(clock() - t0)
+    samples.sort()
+    return {"name": name, "n": n, "median_us": statistics.median(samples) / 1e3,
+            "p99_us": samples[int(0.99 * (n - 1))] / 1e3}  # fmt: skip
+
+
+def codec_rows(n: int) -> list[Row]:
+    pc, dsp = CanCodec(0x100, 1, "pc"), CanCodec(0x100, 1, "dsp")
+    frames = [dsp.encode(SensorFrame(k, 0.1 + 1e-6 * k, 2e5 + k, 3e5, Status.NONE)) for k in range(n)]
+    cmds = [CommandFrame(k, 5.0 + 1e-4 * (k % 1000), Valve.A) for k in range(n)]
+    db = load_db()
+    sensor_db, cmd_db = db.get_message_by_name("SensorFrame"), db.get_message_by_name("CommandFrame")
+    cmd_sig = {"CRC": 0, "Counter": 1, "Valve": 1, "Enable": 1, "Voltage": 5.0}
+    s_pc, s_dsp = SerialCodec(0x100, 1, "pc"), SerialCodec(0x100, 1, "dsp")
+    wires = [s_dsp.encode(SensorFrame(k, 0.1, 2e5, 3e5)) for k in range(n)]
+    rows = [
+        timed("decode SensorFrame (CanCodec, E2E checked)", n, lambda i: pc.decode(*frames[i])),
+        timed("encode CommandFrame (CanCodec, counter+CRC)", n, lambda i: pc.encode(cmds[i])),
+        timed("  ref: cantools decode SensorFrame (no E2E)", n, lambda i: sensor_db.decode(frames[i][1], False)),
+        timed("  ref: cantools encode CommandFrame (no E2E)", n, lambda i: cmd_db.encode(cmd_sig)),
+        timed("serial: feed one SensorFrame (COBS+CRC16+CAN)", n, lambda i: s_pc.feed(wires[i])),
+        timed("serial: encode CommandFrame", n, lambda i: s_pc.encode(cmds[i])),
+    ]
+    assert pc.stats["decoded"] == n and s_pc.stats["decoded"] == n, "benchmark decoded less than it sent"
+    return rows
+
+
+def bus_rows(interface: str, channel: str, n: int) -> list[Row]:
+    cfg = CanConfig(interface=interface, channel=channel, node_id=1)
+    with CanLink(cfg, "pc") as pc, CanLink(cfg, "dsp") as dsp:
+        cmds = [CommandFrame(k, 5.0, Valve.A) for k in range(n)]
+        sensors = [SensorFrame(k, 0.1, 2e5, 3e5) for k in range(n)]
+        rows = [timed(f"{interface}: send CommandFrame", n, lambda i: pc.send(cmds[i]))]
+        drain(dsp)
+        drain(pc)  # udp_multicast: the PC hears its own commands back
+        rows.append(timed(f"{interface}: poll, nothing waiting", n, lambda i: pc.poll()))
+
+        def wait_arrival(i: int) -> None:
+            dsp.send(sensors[i])
+            wait_readable(pc)
+
+        got: list = []
+        rows.append(timed(f"{interface}: poll, one SensorFrame waiting", n, lambda i: got.extend(pc.poll()),
+                          setup=wait_arrival))  # fmt: skip
+        lat: list = []
+        rows.append(timed(f"{interface}: send -> poll returns it (latency)", n,
+                          lambda i: (dsp.send(sensors[i]), spin(pc, lat))))  # fmt: skip
+        lost = n - len(got)
+        if lost:
+            print(f"warning: {interface}: {lost} of {n} frames did not arrive in time", file=sys.stderr)
+    return rows
+
+
+def drain(link: CanLink) -> None:
+    """Until nothing has arrived for 50 ms."""
+    quiet_since = time.monotonic()
+    while time.monotonic() - quiet_since < 0.05:
+        before = link.stats
+        if link.poll(256) or link.stats != before:
+            quiet_since = time.monotonic()
+
+
+def wait_readable(link: CanLink) -> None:
+    """Until a frame is there to poll (virtual: at once; udp: after the kernel delivered it)."""
+    fd = link.fileno()
+    if fd is not None:
+        import select
+
+        select.select([fd], [], [], 1.0)
+
+
+def spin(link: CanLink, out: list) -> None:
+    deadline = time.perf_counter() + 1.0
+    while time.perf_counter() < deadline:
+        msgs = link.poll()
+        if msgs:
+            out.extend(msgs)
+            return
+
+
+def udp_in_netns(n: int) -> list[Row]:
+    from hal.bench.netns import GROUP, NetNs
+
+    with NetNs() as ns:
+        res = ns.run([sys.executable, __file__, "--udp-only", "-n", str(n), "--group", GROUP],
+                     capture_output=True, text=True, timeout=600)  # fmt: skip
+    if res.returncode != 0:
+        raise RuntimeError(f"udp_multicast benchmark failed: {res.stderr.strip()}")
+    return json.loads(res.stdout)
+
+
+def table(rows: list[Row]) -> str:
+    w = max(len(str(r["name"])) for r in rows)
+    lines = [f"{'':{w}}  {'median us':>10}  {'p99 us':>8}"]
+    lines += [f"{r['name']:{w}}  {r['median_us']:10.2f}  {r['p99_us']:8.2f}" for r in rows]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("-n", type=int, default=20_000, help="calls per measurement")
+    ap.add_argument("--no-udp", action="store_true", help="skip udp_multicast")
+    ap.add_argument("--udp-only", action="store_true", help=argparse.SUPPRESS)  # inside the namespace
+    ap.add_argument("--group", default="239.74.163.2", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.udp_only:
+        print(json.dumps(bus_rows("udp_multicast", args.group, args.n)))
+        return 0
+    rows = codec_rows(args.n) + bus_rows("virtual", f"bench-{uuid.uuid4().hex[:8]}", args.n)
+    if not args.no_udp:
+        rows += udp_in_netns(args.n)
+    print(table(rows))
+    meta = {"python": platform.python_version(), "machine": platform.machine(), "n": args.n,
+            "note": "per call, perf_counter_ns; shared machine, p99 is noisy"}  # fmt: skip
+    OUT.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    print(f"written to {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""CanLink: the protocol on any python-can bus (socketcan, virtual, udp_multicast, adapters).
+
+Reads with ``bus.recv(timeout=0)`` from the caller's loop, no Notifier thread, so the 1 kHz
+loop owns its process. Only the other side's IDs are received: by the bus's own filters where
+the driver filters in the kernel or the adapter (socketcan, ...), here otherwise. python-can's
+software filtering is not used: its ``recv(0)`` returns None on a frame it filtered out even
+when more frames wait behind it, and on udp_multicast every bus hears its own frames, so each
+own frame would end a poll early. Own frames heard back are counted as ``echo``, any other
+frame that is not ours as ``unknown_id``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+
+from hal.config import CanConfig, RigConfig
+from hal.link import Link, Role
+from hal.protocol.can_codec import CanCodec
+from pneuservo.errors import RigError
+
+class CanLink(Link):
+    def __init__(self, cfg: CanConfig, role: Role = "pc") -> None:
+        codec = CanCodec(cfg.base_id, cfg.node_id, role)
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in codec.rx_ids()]
+        try:
+            bus = can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters, **cfg.options)
+        except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+            raise RigError(f"rig.can: cannot open {cfg.interface} bus {cfg.channel!r}: {exc}") from exc
+        self._bus = bus
+        self._rx_ids = frozenset(codec.rx_ids())
+        # A driver that filters in hardware overrides _apply_filters (python-can 4.x).
+        self._soft_filter = type(bus)._apply_filters is can.BusABC._apply_filters
+        if self._soft_filter:
+            bus.set_filters(None)
+        self._logger: can.Listener | None = None
+        if cfg.log_file:
+            try:
+                self._logger = can.Logger(cfg.log_file)
+            except (OSError, ValueError) as exc:
+                bus.shutdown()
+                raise RigError(f"rig.can.log_file: cannot record to {cfg.log_file!r}: {exc}") from exc
+        self.channel = cfg.channel
+        self._tx_ids = frozenset(e.arb_id for e in codec.entries.values()) - frozenset(codec.rx_ids())
+        super().__init__(codec, role)
+        self._link_stats["echo"] = 0
+
+    @classmethod
+    def from_config(cls, rig_cfg: RigConfig, role: Role = "pc") -> "CanLink":
+        return cls(rig_cfg.can, role)
+
+    def _send_raw(self, unit: tuple[int, bytes]) -> None:
+        msg = can.Message(arbitration_id=unit[0], data=unit[1], is_extended_id=False, channel=self.channel)
+        try:
+            self._bus.send(msg, timeout=0)
+        except can.CanError as exc:
+            raise OSError(str(exc)) from exc
+        if self._logger is not None:
+            msg.timestamp = time.time()
+            msg.is_rx = False
+            self._logger(msg)
+
+    def _recv_raw(self) -> tuple[int, bytes] | None:
+        bus = self._bus
+        for _ in range(256):  # bounded: a flood of foreign frames cannot hold the loop
+            msg = bus.recv(timeout=0)
+            if msg is None:
+                return None
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.arbitration_id not in self._rx_ids:
+                if msg.arbitration_id in self._tx_ids and not msg.is_extended_id:
+                    self._link_stats["echo"] += 1  # udp_multicast loops our own frames back: expected
+                else:
+                    self.codec.stats["unknown_id"] += 1  # a foreign frame got this far: count it
+                continue
+            if self._logger is not None:
+                self._logger(msg)
+            return msg.arbitration_id, msg.data
+        return None
+
+    def fileno(self) -> int | None:
+        try:
+            fd = self._bus.fileno()
+        except NotImplementedError:
+            return None
+        return fd if fd >= 0 else None
+
+    def _close(self) -> None:
+        try:
+            self._bus.shutdown()
+        finally:
+            if self._logger is not None:
+                self._logger.stop()
