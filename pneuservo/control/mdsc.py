@@ -1,31 +1,143 @@
-"""Modified (adaptive) dynamic surface control, control.md section 4."""
+"""Modified (adaptive) dynamic surface control, control.md section 4.
+
+The surfaces and filters are DSC's (this class reuses its S1/S2/S3 steps); only the last
+step changes. Model x3' = th1 x1 + th2 x2 + th3 x3 + lambda u + d, |d| <= D:
+
+    ubar = -k3 S3 - (th1^ x1 + th2^ x2 + th3^ x3) + x3d' - D^ sat(S3/eps)
+    u    = beta^ ubar                                           (eq 41: lambda u = ubar + lambda beta~ ubar)
+    thi^' =  g_i (xi S3 - eta_i (thi^ - thi0))                  th0 = (0, -C/A, -B/A)
+    beta^' = -g_b (ubar S3 + eta_b (beta^ - beta0))             beta0 = A/K1
+    D^'    =  g_D (|S3| - eta_D D^)                             (eq 46, sigma-modification)
+
+beta^ is projected into beta_range (factors of beta0) and D^ into [0, D_max]. The paper's
+proof uses sign(S3) and leaks toward zero; control.md (followed here) uses the boundary
+layer sat(S3/eps) and leaks toward the nominal values, which keeps the estimates bounded
+under sensor noise. x1 is the position in the controller's frame (relative to the start),
+so th1^ x1 is the adaptive term that removes a constant load at a held position.
+
+The estimates are integrated by forward Euler over the period dt, after u is computed
+(u at sample k uses the estimates of sample k). Under output saturation the estimates
+that would wind up are frozen: beta^ stops when its change would push u = beta^ ubar
+further past the limit, and th^ and D^ stop while u is saturated and
+their change would make ubar push further past it: S3 then grows because the actuator
+is at its limit, not because the model is wrong, and adapting on it only stores error
+(a 14 cm 5 Hz sine with K1 50 % low saturates for a while: 0.83 mm RMS with this freeze,
+42 mm when only beta^ is frozen).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from pneuservo.config.typed import Invalid, spec
-from pneuservo.control.dsc import DSCGains
+from pneuservo.control.base import OutputLimits, Reference
+from pneuservo.control.dsc import DSC, DSCGains
+from pneuservo.model import Coefficients
 
 
 @dataclass(frozen=True)
 class MDSCGains(DSCGains):
-    """DSC gains plus the adaptation of theta^, beta^ and D^ (control.md section 4)."""
+    """DSC gains plus the adaptation of theta^, beta^ and D^ (control.md section 4).
 
-    gamma_theta: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    eta_theta: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    gamma_beta: float = spec(0.0, ge=0)
-    eta_beta: float = spec(0.0, ge=0)
-    beta_range: tuple[float, float] = (0.25, 4.0)
-    gamma_D: float = spec(0.0, ge=0)
-    eta_D: float = spec(0.0, ge=0)
-    D_max: float = spec(1e6, gt=0, unit="m/s^3")
-    eps: float = spec(1.0, gt=0, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
+    Units follow from the laws with S3 in m/s^2 and ubar in m/s^3; what matters for tuning
+    is the leakage rate gamma * eta [1/s] of each estimate (th1^ 8 /s, beta^ and D^
+    0.06 /s here): it keeps an estimate bounded when noise or a limit cycle pumps it.
+
+    Defaults, tuned on the worked-default model at 1 kHz with k = 100 /s, tau = 2 ms on
+    the linear plant (tests/test_control_mdsc.py: a 5 cm step under Fw = 5 + 5 sin(5 pi t) N,
+    a 5 Hz sine with the plant's K1 40 % low) and checked on the nonlinear plant with
+    estimated states (50 mm step: overshoot 0.3-1.1 %, settling 0.08-0.09 s over seeds 0-4;
+    the gains before that check overshot 5 %). th1^ carries a steady load at a held
+    position (x1 is relative to the start), beta^ a control-gain error, D^ sat(S3/eps) the
+    rest. th2^ and th3^ do not adapt by default: on a sine they trade against beta^ and
+    made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
+    D^ sat(S3/eps) adds up to D_max/eps to k3 near S3 = 0: keep (k3 + D_max/eps) dt below
+    1 (here 0.85 at 1 kHz), or the S3 loop overshoots within one period.
+    """
+
+    gamma_theta: tuple[float, float, float] = spec((4e6, 0.0, 0.0), ge=0, doc="adaptation gains g_1..g_3")
+    eta_theta: tuple[float, float, float] = spec((2e-6, 0.0, 0.0), ge=0, doc="leakage toward th0")
+    gamma_beta: float = spec(2e-5, ge=0, doc="adaptation gain of beta^")
+    eta_beta: float = spec(3e3, ge=0, doc="leakage of beta^ toward A/K1")
+    beta_range: tuple[float, float] = spec((0.25, 4.0), gt=0, doc="projection of beta^, factors of A/K1")
+    gamma_D: float = spec(200.0, ge=0, doc="adaptation gain of D^")
+    eta_D: float = spec(2.5e-4, ge=0, doc="leakage of D^ toward 0")
+    D_max: float = spec(1500.0, gt=0, unit="m/s^3", doc="projection bound of D^")
+    eps: float = spec(2.0, gt=0, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
 
     def check(self) -> None:
         lo, hi = self.beta_range
         if not 0 < lo < hi:
             raise Invalid("beta_range", f"must be 0 < min < max (factors of nominal A/K1), got {list(self.beta_range)}")
-        for name in ("gamma_theta", "eta_theta"):
-            if any(g < 0 for g in getattr(self, name)):
-                raise Invalid(name, "must be >= 0")
+        if not lo <= 1.0 <= hi:
+            raise Invalid("beta_range", f"must contain 1 (the nominal A/K1), got {list(self.beta_range)}")
+
+
+class MDSC(DSC):
+    """DSC's surfaces with adaptive th^, beta^ and a robust term D^ sat(S3/eps).
+
+    reset() is DSC's (filters start at their input); it keeps the estimates, so a
+    re-enable keeps what was learnt. reset_estimates() returns them to nominal.
+    """
+
+    kind = "mdsc"
+    gains: MDSCGains
+
+    def __init__(self, coeffs: Coefficients, gains: MDSCGains, limits: OutputLimits) -> None:
+        super().__init__(coeffs, gains, limits)
+        self.th0 = (0.0, -self._C_A, -self._B_A)
+        self.th1, self.th2, self.th3 = self.th0
+        self.beta = self._beta0
+        self.D = 0.0
+        self.ubar = self.u_raw = self.sat = 0.0
+
+    def law(self, x1: float, x2: float, x3: float) -> float:
+        """ubar (control.md section 4) and u = beta^ ubar (eq 41), before saturation."""
+        g = self.gains
+        s = self.S3 / g.eps
+        self.sat = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
+        self.ubar = (-g.k3 * self.S3 - (self.th1 * x1 + self.th2 * x2 + self.th3 * x3)
+                     + self.x3d_dot - self.D * self.sat)
+        self.u_raw = self.beta * self.ubar
+        return self.u_raw
+
+    def adapt(self, x1: float, x2: float, x3: float, dt: float) -> None:
+        """One forward-Euler step of the adaptation laws (eq 46 with sigma-modification)."""
+        g = self.gains
+        S3 = self.S3
+        over = self.u_raw - self.limits.clamp(self.u_raw)  # > 0 above u_max, < 0 below u_min
+        # beta^ (projected): frozen when its change would push u further past the limit.
+        dbeta = -g.gamma_beta * (self.ubar * S3 + g.eta_beta * (self.beta - self._beta0)) * dt
+        if over * dbeta * self.ubar <= 0.0:
+            lo, hi = g.beta_range
+            b = self.beta + dbeta
+            self.beta = max(lo * self._beta0, min(hi * self._beta0, b))
+        # th^ and D^ move ubar by -dth x and -dD sat(S3/eps); frozen if that winds up.
+        (g1, g2, g3), (e1, e2, e3) = g.gamma_theta, g.eta_theta
+        d1 = g1 * (x1 * S3 - e1 * (self.th1 - self.th0[0])) * dt
+        d2 = g2 * (x2 * S3 - e2 * (self.th2 - self.th0[1])) * dt
+        d3 = g3 * (x3 * S3 - e3 * (self.th3 - self.th0[2])) * dt
+        if over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3) <= 0.0:
+            self.th1 += d1
+            self.th2 += d2
+            self.th3 += d3
+        dD = g.gamma_D * (abs(S3) - g.eta_D * self.D) * dt
+        if over * self.beta * -dD * self.sat <= 0.0:
+            self.D = max(0.0, min(g.D_max, self.D + dD))
+
+    def reset_estimates(self) -> None:
+        """Return th^, beta^ and D^ to their nominal values."""
+        self.th1, self.th2, self.th3 = self.th0
+        self.beta = self._beta0
+        self.D = 0.0
+
+    def update(self, t: float, dt: float, x1: float, x2: float, x3: float, ref: Reference) -> float:
+        u = super().update(t, dt, x1, x2, x3, ref)
+        self.adapt(x1, x2, x3, dt)
+        return u
+
+    def signals(self) -> dict[str, float]:
+        sig = super().signals()
+        sig.update({"th1": self.th1, "th2": self.th2, "th3": self.th3, "beta": self.beta,
+                    "D": self.D, "ubar": self.ubar})
+        return sig

@@ -1,0 +1,175 @@
+"""MDSC (control.md section 4) against DSC on the paper's disturbance and model-error
+cases, its reduction to DSC, projection, saturation freeze; and the controller registry."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pneuservo.config.schema import Config
+from pneuservo.config.typed import BuildError, build
+from pneuservo.control import REGISTRY, controller_class, make_controller
+from pneuservo.control.base import OutputLimits, Reference
+from pneuservo.control.dsc import DSC, DSCGains
+from pneuservo.control.mdsc import MDSC, MDSCGains
+from pneuservo.control.pid import PID
+from pneuservo.plant.linear import LinearPlant
+from test_control_dsc import COEFFS, DT, LIMITS, closed_loop, rms_second_half, sine, step
+
+FW = lambda t: 5.0 + 5.0 * math.sin(5 * math.pi * t)  # noqa: E731  (N, the paper's Fig. 5)
+NO_ADAPTATION = MDSCGains(gamma_theta=(0.0, 0.0, 0.0), gamma_beta=0.0, gamma_D=0.0)
+
+
+def mdsc(gains: MDSCGains | None = None) -> MDSC:
+    return MDSC(COEFFS, gains or MDSCGains(), LIMITS)
+
+
+def steady_state_error(errors: list[float]) -> float:
+    """Mean |x1d - x1| over the last 0.2 s (200 samples) of the run."""
+    return sum(abs(e) for e in errors[-200:]) / 200
+
+
+def test_step_under_force_disturbance_mdsc_error_below_0p2_dsc():
+    dsc_e = steady_state_error(closed_loop(DSC(COEFFS, DSCGains(), LIMITS), step(0.05), 1.5, Fw=FW)[0])
+    mdsc_e = steady_state_error(closed_loop(mdsc(), step(0.05), 1.5, Fw=FW)[0])
+    assert mdsc_e <= 0.2 * dsc_e
+    assert mdsc_e <= 0.1 * dsc_e  # measured 0.013 mm against 0.30 mm: 0.044
+
+
+def test_5hz_sine_with_k1_40pc_low_mdsc_error_below_0p5_dsc():
+    plant = COEFFS.scaled(K1=0.6)
+    dsc_rms = rms_second_half(closed_loop(DSC(COEFFS, DSCGains(), LIMITS), sine(5.0), plant=plant)[0])
+    mdsc_rms = rms_second_half(closed_loop(mdsc(), sine(5.0), plant=plant)[0])
+    assert mdsc_rms <= 0.5 * dsc_rms
+    assert mdsc_rms <= 0.15 * dsc_rms  # measured 0.38 mm against 6.5 mm: 0.057
+
+
+def test_nominal_sine_tracking_is_kept():
+    assert rms_second_half(closed_loop(mdsc(), sine(1.6))[0]) < 0.1e-3  # measured 0.057 mm
+    assert rms_second_half(closed_loop(mdsc(), sine(5.0))[0]) < 1.5e-3  # measured 0.94 mm (DSC: 0.45, D^ stiffens S3)
+
+
+def test_reduces_to_dsc_without_adaptation():
+    plant = COEFFS.scaled(K1=0.7, C=1.2)
+    e_d, u_d = closed_loop(DSC(COEFFS, DSCGains(), LIMITS), sine(3.0), 0.6, plant=plant, Fw=FW)
+    ctrl = mdsc(NO_ADAPTATION)
+    e_m, u_m = closed_loop(ctrl, sine(3.0), 0.6, plant=plant, Fw=FW)
+    assert np.allclose(u_m, u_d, rtol=1e-12, atol=1e-6)
+    assert ctrl.beta == COEFFS.A / COEFFS.K1 and ctrl.D == 0.0
+    assert (ctrl.th1, ctrl.th2, ctrl.th3) == (0.0, -COEFFS.C / COEFFS.A, -COEFFS.B / COEFFS.A)
+
+
+def test_bumpless_enable_like_dsc():
+    u0 = 4e4
+    v = COEFFS.K1 * u0 / COEFFS.C
+    ctrl = mdsc()
+    ctrl.reset(0.01, v, 0.0, Reference(0.01, v), u0)
+    assert ctrl.update(0.0, DT, 0.01, v, 0.0, Reference(0.01, v)) == pytest.approx(u0, rel=1e-9)
+
+
+def test_projection_holds_under_a_hostile_run():
+    g = dataclasses.replace(MDSCGains(), gamma_theta=(1e8, 1e4, 10.0), gamma_beta=1e-2, gamma_D=1e6,
+                            eta_beta=0.0, eta_D=0.0)
+    ctrl = mdsc(g)
+    rng = np.random.default_rng(1)
+    p = LinearPlant(COEFFS.scaled(K1=0.2, B=3.0), DT)  # a control gain 5x below the model's
+    p.reset()
+    b0 = COEFFS.A / COEFFS.K1
+    lo, hi = g.beta_range[0] * b0, g.beta_range[1] * b0
+    ref = sine(4.0, 0.12)
+    ctrl.reset(*p.states, ref(0.0))
+    hit_hi = hit_D = False
+    for k in range(3000):
+        x1, x2, x3 = p.states
+        noisy = (x1 + 1e-4 * rng.standard_normal(), x2 + 0.05 * rng.standard_normal(),
+                 x3 + 20 * rng.standard_normal())
+        u = ctrl.update(k * DT, DT, *noisy, ref(k * DT))
+        p.step(u, 40 * rng.standard_normal() + 20 * math.copysign(1, math.sin(3 * k * DT)))
+        assert lo <= ctrl.beta <= hi and 0.0 <= ctrl.D <= g.D_max
+        assert all(math.isfinite(s) for s in ctrl.signals().values())
+        hit_hi |= ctrl.beta == hi
+        hit_D |= ctrl.D == g.D_max
+    assert hit_hi and hit_D  # the run did push both estimates onto their bounds
+
+
+def test_beta_stops_winding_up_under_saturation():
+    g = dataclasses.replace(MDSCGains(), gamma_beta=1e-3, gamma_theta=(0.0, 0.0, 0.0), gamma_D=0.0)
+    ctrl = mdsc(g)
+    # A blocked piston 0.2 m behind the reference: ubar = 2e5 m/s^3 > 0 and S3 = -2000 m/s^2,
+    # so beta^' = -g ubar S3 > 0 would raise the saturated u further.
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.2))
+    beta0 = ctrl.beta
+    for k in range(50):
+        assert ctrl.update(k * DT, DT, 0.0, 0.0, 0.0, Reference(0.2)) == LIMITS.u_max
+        assert ctrl.ubar == pytest.approx(2e5) and ctrl.S3 == pytest.approx(-2000)
+    assert ctrl.beta == beta0
+    # Unsaturated, the same law adapts.
+    wide = MDSC(COEFFS, dataclasses.replace(g, gamma_beta=1e-7), OutputLimits(-1e9, 1e9))
+    wide.reset(0.0, 0.0, 0.0, Reference(0.2))
+    wide.update(0.0, DT, 0.0, 0.0, 0.0, Reference(0.2))
+    assert wide.beta == pytest.approx(beta0 + DT * 1e-7 * 2e5 * 2000, rel=1e-9)
+
+
+def test_adaptation_is_the_euler_step_of_the_laws():
+    g = MDSCGains(gamma_theta=(3.0, 2.0, 1.0), eta_theta=(0.1, 0.2, 0.3), gamma_beta=1e-6, eta_beta=0.5,
+                  gamma_D=10.0, eta_D=0.1)
+    ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    x = (0.001, 0.02, 0.5)
+    ctrl.update(0.0, DT, *x, Reference(0.002, 0.01))
+    S3, ubar, th0 = ctrl.S3, ctrl.ubar, ctrl.th0
+    assert ctrl.th1 == pytest.approx(th0[0] + DT * 3.0 * x[0] * S3, rel=1e-12)
+    assert ctrl.th2 == pytest.approx(th0[1] + DT * 2.0 * x[1] * S3, rel=1e-12)
+    assert ctrl.th3 == pytest.approx(th0[2] + DT * 1.0 * x[2] * S3, rel=1e-12)
+    assert ctrl.beta == pytest.approx(COEFFS.A / COEFFS.K1 - DT * 1e-6 * ubar * S3, rel=1e-12)
+    assert ctrl.D == pytest.approx(DT * 10.0 * abs(S3), rel=1e-12)
+
+
+def test_signals_expose_the_estimates():
+    ctrl = mdsc()
+    closed_loop(ctrl, step(0.05), 0.3, Fw=FW)
+    sig = ctrl.signals()
+    for name in ("S1", "S2", "S3", "x2d", "x3d", "th1", "th2", "th3", "beta", "D", "ubar"):
+        assert math.isfinite(sig[name])
+    assert sig["th1"] < 0  # it learnt the load: d = -K2 Fw / A < 0 at x1 > 0
+    assert sig["D"] > 0
+    ctrl.reset(0.05, 0.0, 0.0, Reference(0.05))
+    assert ctrl.th1 == sig["th1"]  # a re-enable keeps what was learnt
+    ctrl.reset_estimates()
+    assert (ctrl.th1, ctrl.beta, ctrl.D) == (0.0, COEFFS.A / COEFFS.K1, 0.0)
+
+
+def test_gains_check_refuses_a_bad_beta_range():
+    with pytest.raises(BuildError, match="beta_range"):
+        build(MDSCGains, {"beta_range": [2.0, 4.0]})
+    with pytest.raises(BuildError, match="gamma_theta"):
+        build(MDSCGains, {"gamma_theta": [1.0, -1.0, 0.0]})
+
+
+# --- the registry ---------------------------------------------------------------------------
+
+def test_make_controller_builds_each_kind_from_the_config():
+    cfg = Config()
+    assert isinstance(make_controller(cfg), MDSC)  # the default kind
+    assert isinstance(make_controller(cfg, "dsc"), DSC) and not isinstance(make_controller(cfg, "dsc"), MDSC)
+    pid = make_controller(cfg, "pid")
+    assert isinstance(pid, PID) and pid.gains == cfg.controller.pid and pid.limits == cfg.controller.limits
+    ctrl = make_controller(cfg, "mdsc")
+    assert ctrl.beta == pytest.approx(cfg.plant_model.resolved().A / cfg.plant_model.resolved().K1)
+    with pytest.raises(ValueError, match="unknown controller kind 'lqr'"):
+        make_controller(cfg, "lqr")
+
+
+def test_registry_imports_a_law_only_when_chosen():
+    code = ("import sys, pneuservo.control as c; "
+            "print('pneuservo.control.ffopid' in sys.modules, 'pneuservo.control.mdsc' in sys.modules); "
+            "c.controller_class('mdsc'); print('pneuservo.control.mdsc' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False", "True"]
+    assert set(REGISTRY) == {"pid", "dsc", "mdsc", "ffopid"}
+    assert controller_class("dsc") is DSC
