@@ -96,6 +96,22 @@ def jobs(figures=FIGURES, plants=PLANTS, feedbacks=FEEDBACKS) -> list[Job]:
     return out
 
 
+SEEDS = tuple(range(8))
+
+
+def seed_jobs(seeds=SEEDS) -> list[Job]:
+    """The nonlinear-plant claims again over sensor-noise seeds: stick-slip makes them seed-dependent."""
+    fig = next(f for f in FIGURES if f.key == "fig10")
+    out = []
+    for case in fig.cases:
+        for ctrl in ("pid", "mdsc"):
+            for seed in seeds:
+                s = Scenario(controller=ctrl, plant="nonlinear", feedback="estimated", trajectory=case.trajectory,
+                             duration=case.duration, seed=seed)
+                out.append(Job(fig.key, case, s))
+    return out
+
+
 @dataclass(frozen=True)
 class Claim:
     """A claim of the issue: a measured value against a bound (value <= bound, or >= when 'at_least')."""
