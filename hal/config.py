@@ -16,7 +16,7 @@ class CanConfig:
     channel: str = "pneuservo"
     options: dict[str, Any] = field(default_factory=dict)  # extra can.Bus kwargs, e.g. bitrate
     base_id: int = spec(0x100, ge=0, le=0x7FF, doc="first arbitration ID of the protocol")
-    node_id: int = spec(1, ge=0, le=15, doc="this rig's node; added to every ID")
+    node_id: int = spec(0, ge=0, le=15, doc="this rig's node; added to every ID (0: the DBC's own IDs, so stock cantools decodes a log)")
     log_file: str = spec("", doc="record the bus to this python-can log (.log/.asc/.blf); empty = off")
 
 

@@ -133,7 +133,7 @@ def test_open_link_from_rig_config(can_cfg: CanConfig) -> None:
         assert [m.seq for m in pc.poll()] == [5]
     with open_link(RigConfig(backend="serial"), "dsp") as ser:
         assert isinstance(ser, SerialLink)
-        assert ser.codec.can.entries["SensorFrame"].arb_id == 0x100 + 0x20 + 1  # rig.can's IDs
+        assert ser.codec.can.entries["SensorFrame"].arb_id == 0x100 + 0x20 + RigConfig().can.node_id  # rig.can's IDs
 
 
 @pytest.mark.parametrize(("node", "mask_args"), [(0, []), (1, ["-m", "0x7F0"])])

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from pneuservo.control.base import Reference
@@ -80,7 +80,9 @@ def test_move_limits_and_end(move: Move) -> None:
     # The last segment's own integration lands at the distance, at rest.
     end = move.sample(move.duration * (1 - 1e-12))
     assert end.x == pytest.approx(move.distance, rel=1e-6, abs=1e-12)
-    assert abs(end.v) < 1e-6 * move.vmax + 1e-12 and abs(end.a) < 1e-6 * move.amax + 1e-9
+    # Sampled duration * 1e-12 before the end, so a can still be up to jmax times that.
+    assert abs(end.v) < 1e-6 * move.vmax + 1e-12
+    assert abs(end.a) < 1e-6 * move.amax + 10 * move.jmax * move.duration * 1e-12
     final = move.sample(move.duration + 1.0)
     assert (final.x, final.v, final.a) == (move.distance, 0.0, 0.0)
 
@@ -89,10 +91,9 @@ def test_move_limits_and_end(move: Move) -> None:
 @given(move=moves, frac=st.floats(0.0, 1.0))
 def test_move_derivatives(move: Move, frac: float) -> None:
     t = frac * move.duration
-    if min(abs(t - tb) for tb in move._t + [move.duration]) < 10 * H:
-        t += 20 * H  # j jumps at the segment boundaries
-    if t >= move.duration - 10 * H:
-        return
+    # j jumps at the segment boundaries (some segments are shorter than the stencil).
+    assume(min(abs(t - tb) for tb in move._t + [move.duration]) >= 10 * H)
+    assume(t < move.duration - 10 * H)
     lo, mid, hi = move.sample(t - H), move.sample(t), move.sample(t + H)
     assert (hi.x - lo.x) / (2 * H) == pytest.approx(mid.v, rel=1e-5, abs=1e-7 * move.vmax)
     assert (hi.v - lo.v) / (2 * H) == pytest.approx(mid.a, rel=1e-5, abs=1e-6 * move.amax)

@@ -1,0 +1,262 @@
+"""The rig as the controller loop sees it: one consistent sample in, one command out, per cycle.
+
+``Rig`` sits on a ``hal.link.Link`` of role 'pc' (in-process emulated DSP, CAN or serial)
+and owns the devices' calibrations (hal.devices). The loop is read -> update -> write:
+
+    with Rig(link, cfg.rig) as rig:
+        rig.configure(); rig.activate()
+        while running:
+            s = rig.read()              # newest sensor frame, its age, frames lost since last read
+            rig.write(controller(s))    # u [Pa gauge] -> valve (hysteresis) + regulator voltage
+
+Lifecycle (ros2_control's, with its gap closed): UNCONFIGURED -> configure() -> INACTIVE ->
+activate() -> ACTIVE. ``write`` raises CommandError unless ACTIVE; in every other state the
+only command that goes out is the safe one. ``deactivate``/``close`` send the safe command;
+``close`` is safe to call twice. Nothing here starts a thread or reads a clock other than
+the injected ``clock`` (default: the link's own, else time.monotonic), so on the in-process
+backend the rig runs in simulated time.
+
+A DSP reboot (its REBOOTED flag coming up) is counted, not taken for lost frames, and the
+rig sends its DspConfig again. A sensor frame older than ``sensor_timeout`` while ACTIVE
+makes ``read`` send the safe command, drop to INACTIVE and raise RigError (the DSP's own
+watchdog covers the other direction). Heartbeats go out every ``status_period`` from ``read``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable
+
+from hal.config import RigConfig
+from hal.devices import PositionSensor, PressureSensor, Regulator, Valve
+from hal.link import Link
+from hal.messages import CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, SensorFrame, Status
+from hal.messages import Valve as ValvePosition
+from pneuservo.errors import CommandError, RigError
+
+
+class RigState(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+
+
+@dataclass(slots=True)
+class Sample:
+    """One cycle's reading; the rig updates the same object in place every ``read``."""
+
+    x: float = math.nan  # piston position [m]
+    p1: float = math.nan  # chamber pressures [Pa abs]
+    p2: float = math.nan
+    seq: int = -1  # the DSP's sample number (as the link carries it)
+    status: Status = Status.NONE  # the DSP's flags, plus SENSOR_FAULT if a reading is out of range here
+    t: float = math.nan  # receive time of the frame [s, rig clock]
+    age: float = math.inf  # now - t [s]
+    lost: int = 0  # frames lost (sequence gaps) since the previous read
+    frames: int = 0  # sensor frames received by this read (the newest is the sample)
+    fresh: bool = False  # a new frame arrived in this read
+    valid: bool = False  # x, p1, p2 inside their configured ranges
+
+
+class Rig:
+    """The rig over a PC-side link; see the module docstring for the cycle and the lifecycle."""
+
+    def __init__(self, link: Link, cfg: RigConfig, clock: Callable[[], float] | None = None) -> None:
+        self.link = link
+        self.cfg = cfg
+        self.clock = clock or getattr(link, "clock", None) or time.monotonic
+        self.position = PositionSensor(cfg.position)
+        self.pressure = PressureSensor(cfg.pressure)
+        self.regulator = Regulator(cfg.regulator)
+        self.valve = Valve(cfg.valve)
+        # The sample number's width on this link: gaps are counted modulo it (0: unbounded).
+        self.seq_modulo: int = getattr(link, "seq_modulo", 0)
+        self.state = RigState.UNCONFIGURED
+        self.sample = Sample()
+        self.dsp_status: DspStatus | None = None
+        self.dsp_heartbeat: Heartbeat | None = None
+        self.faults: deque[Fault] = deque(maxlen=64)
+        self.stats = {"frames": 0, "lost": 0, "reboots": 0, "out_of_range": 0, "timeouts": 0,
+                      "commands": 0, "faults": 0}
+        self._cmd_seq = 0
+        self._t_frame = self.clock()  # no frame yet: the age counts from construction
+        self._t_heartbeat = -math.inf
+        self._t_start = self._t_frame
+        self._lost_pending = 0
+        self._last_seq = -1
+        self._last_rebooted = False
+        self._resend_config = False
+        self._closed = False
+
+    # -- lifecycle ---------------------------------------------------------------------
+
+    def configure(self) -> None:
+        """UNCONFIGURED -> INACTIVE: give the DSP its watchdog and safe valve, outputs safe."""
+        self._require_open()
+        if self.state != RigState.UNCONFIGURED:
+            raise CommandError(f"configure: rig is {self.state.value}, not unconfigured")
+        self.link.send(DspConfig(self.cfg.watchdog_timeout, self.valve.safe))
+        self.safe()
+        self.state = RigState.INACTIVE
+
+    def activate(self) -> None:
+        """INACTIVE -> ACTIVE: commands are accepted from now on."""
+        self._require_open()
+        if self.state != RigState.INACTIVE:
+            raise CommandError(f"activate: rig is {self.state.value}, not inactive")
+        self.valve.reset()
+        self._t_frame = max(self._t_frame, self.clock() - self.cfg.sensor_timeout / 2)
+        self.state = RigState.ACTIVE
+
+    def deactivate(self) -> None:
+        """ACTIVE -> INACTIVE with the outputs safe."""
+        if self.state == RigState.ACTIVE:
+            self.state = RigState.INACTIVE
+        if not self._closed:
+            self.safe()
+
+    def reset_fault(self) -> None:
+        """Ask the DSP to leave a latched FAULT (it then waits in SAFE)."""
+        self._require_open()
+        self.link.send(DspConfig(self.cfg.watchdog_timeout, self.valve.safe, reset_fault=True))
+
+    # -- the cycle ---------------------------------------------------------------------
+
+    def read(self) -> Sample:
+        """Poll the link once: the newest sensor frame, checked and calibrated, in ``sample``."""
+        self._require_open()
+        s = self.sample
+        frames = 0
+        frame: SensorFrame | None = None
+        for msg in self.link.poll():
+            if type(msg) is SensorFrame:
+                self._count_gap(msg)
+                frame = msg
+                frames += 1
+            elif type(msg) is DspStatus:
+                self.dsp_status = msg
+            elif type(msg) is Heartbeat:
+                self.dsp_heartbeat = msg
+            elif type(msg) is Fault:
+                self.faults.append(msg)
+                self.stats["faults"] += 1
+        now = self.clock()
+        s.frames = frames
+        s.fresh = frame is not None
+        if frame is not None:
+            self._t_frame = now
+            self._take(frame, now)
+        if self._resend_config:
+            self._resend_config = False
+            self.link.send(DspConfig(self.cfg.watchdog_timeout, self.valve.safe))
+        s.age = now - self._t_frame
+        s.lost = self._lost_pending
+        self._lost_pending = 0
+        if now - self._t_heartbeat >= self.cfg.status_period:
+            self._t_heartbeat = now
+            state = DspState.ACTIVE if self.state == RigState.ACTIVE else DspState.SAFE
+            self.link.send(Heartbeat(self.cfg.can.node_id, state, now - self._t_start))
+        if s.age > self.cfg.sensor_timeout and self.state == RigState.ACTIVE:
+            self.stats["timeouts"] += 1
+            self.deactivate()
+            raise RigError(f"no sensor frame for {s.age * 1e3:.1f} ms (rig.sensor_timeout "
+                           f"{self.cfg.sensor_timeout * 1e3:.1f} ms): outputs safe")
+        return s
+
+    def _count_gap(self, msg: SensorFrame) -> None:
+        last = self._last_seq
+        seq = self._last_seq = msg.seq
+        rebooted = bool(msg.status & Status.REBOOTED)
+        was_rebooted, self._last_rebooted = self._last_rebooted, rebooted
+        self.stats["frames"] += 1
+        if last < 0:
+            return
+        if rebooted and not was_rebooted:
+            self.stats["reboots"] += 1  # the DSP restarted its count: the jump is not a loss
+            self._resend_config = self.state != RigState.UNCONFIGURED  # it forgot its DspConfig
+            return
+        delta = seq - last
+        if self.seq_modulo:
+            delta %= self.seq_modulo
+        if delta > 1:
+            self._lost_pending += delta - 1
+            self.stats["lost"] += delta - 1
+
+    def _take(self, frame: SensorFrame, now: float) -> None:
+        s = self.sample
+        s.seq = frame.seq
+        s.t = now
+        x = self.position.convert(frame.x)
+        p1 = self.pressure.convert(frame.p1)
+        p2 = self.pressure.convert(frame.p2)
+        s.x, s.p1, s.p2 = x, p1, p2
+        s.valid = self.position.in_range(x) and self.pressure.in_range(p1) and self.pressure.in_range(p2)
+        status = Status(frame.status)
+        if not s.valid:
+            status |= Status.SENSOR_FAULT
+            self.stats["out_of_range"] += 1
+        s.status = status
+
+    def write(self, u: float) -> None:
+        """Send this cycle's command for the signed regulator pressure u [Pa gauge]."""
+        if self.state != RigState.ACTIVE:
+            raise CommandError(f"write: rig is {self.state.value}; activate() it first")
+        if not math.isfinite(u):
+            self.deactivate()
+            raise CommandError(f"write: u is {u}; outputs safe, rig inactive")
+        valve = self.valve.select(u)
+        v = self.regulator.voltage(self.valve.set_pressure(u, valve))
+        self._send_command(v, valve, True)
+        self.stats["commands"] += 1
+
+    def safe(self) -> None:
+        """Regulator at its safe voltage, valve at its safe position, DSP asked for SAFE."""
+        self._require_open()
+        self._send_command(self.regulator.safe_voltage, self.valve.safe, False)
+
+    def _send_command(self, voltage: float, valve: ValvePosition, enable: bool) -> None:
+        self._cmd_seq += 1
+        self.link.send(CommandFrame(self._cmd_seq, voltage, valve, enable))
+
+    # -- resources ---------------------------------------------------------------------
+
+    def _require_open(self) -> None:
+        if self._closed:
+            raise RigError("the rig is closed")
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Outputs safe, then release the link; safe to call twice."""
+        if self._closed:
+            return
+        try:
+            if not self.link.closed:
+                self.state = RigState.INACTIVE
+                self.safe()
+        finally:
+            self._closed = True
+            self.state = RigState.UNCONFIGURED
+            self.link.close()
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_closed", True):
+            return
+        warnings.warn("Rig was not closed", ResourceWarning, stacklevel=2)
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass

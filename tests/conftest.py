@@ -1,0 +1,48 @@
+"""Shared fixtures: a private network namespace for the cross-process bench."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+from hal.bench.netns import NetNs
+
+REPO = Path(__file__).resolve().parent.parent
+PNEUSERVO = [sys.executable, "-m", "pneuservo.cli.main"]  # what the `pneuservo` script runs
+PROBE = [sys.executable, "-m", "hal.bench.probe"]
+# The 1 kHz bench processes run under SCHED_FIFO where allowed, as on a rig PC: this machine
+# is shared, and under a normal policy the other load decides the sensor rate.
+RT = ["--realtime", "10"] if os.geteuid() == 0 else []
+
+
+@pytest.fixture
+def netns() -> Iterator[NetNs]:
+    """A fresh network namespace (lo only, multicast routed on it) per test; torn down after,
+    with every process started in it. Each test has its own, so concurrent tests cannot hear
+    each other even on the same multicast group."""
+    ns = NetNs()
+    try:
+        yield ns
+    finally:
+        ns.close()
+    assert ns.closed_cleanly, "a process started in the namespace had to be killed"
+
+
+def last_json(text: str) -> dict:
+    """The last line of a process's stdout that is a JSON object (its summary)."""
+    for line in reversed(text.strip().splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    raise AssertionError(f"no JSON summary in output: {text!r}")
+
+
+def finish(proc: subprocess.Popen, timeout: float = 20.0) -> tuple[int, str, str]:
+    """Wait for a process started with pipes; return (returncode, stdout, stderr)."""
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
