@@ -67,8 +67,9 @@ class Link(ABC):
         self._closed = False
 
     @classmethod
-    def from_config(cls, rig_cfg: "RigConfig", role: Role = "pc") -> "Link":
-        """Open this driver as configured (hal.drivers.open_link calls this)."""
+    def from_config(cls, rig_cfg: "RigConfig", role: Role = "pc", cfg: Any = None) -> "Link":
+        """Open this driver as configured (hal.drivers.open_link calls this); ``cfg`` is the
+        whole Config when the caller has it (the in-process backend simulates its plant)."""
         raise NotImplementedError(f"{cls.__name__} cannot be opened from a RigConfig")
 
     # -- the public API, shared by every driver ------------------------------------------

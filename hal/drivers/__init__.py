@@ -7,10 +7,14 @@
 from __future__ import annotations
 
 import importlib
+from typing import TYPE_CHECKING
 
 from hal.config import RigConfig
 from hal.link import Link, Role
 from pneuservo.errors import RigError
+
+if TYPE_CHECKING:
+    from pneuservo.config.schema import Config
 
 DRIVERS: dict[str, str] = {
     "can": "hal.drivers.can_link:CanLink",
@@ -29,7 +33,10 @@ def driver_class(name: str) -> type[Link]:
     return getattr(importlib.import_module(module), cls)
 
 
-def open_link(rig_cfg: RigConfig, role: Role = "pc") -> Link:
-    """Open the link of ``rig_cfg.backend`` for ``role``: 'pc' sends commands and receives
-    sensor frames, 'dsp' (the emulated DSP) the reverse."""
-    return driver_class(rig_cfg.backend).from_config(rig_cfg, role)
+def open_link(cfg: "Config | RigConfig", role: Role = "pc") -> Link:
+    """Open the link of ``rig.backend`` for ``role``: 'pc' sends commands and receives sensor
+    frames, 'dsp' (the emulated DSP) the reverse. Given the whole Config, the in-process
+    backend simulates its ``simulator`` section; given the rig section alone, the defaults."""
+    if isinstance(cfg, RigConfig):
+        return driver_class(cfg.backend).from_config(cfg, role)
+    return driver_class(cfg.rig.backend).from_config(cfg.rig, role, cfg)

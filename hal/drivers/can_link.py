@@ -47,7 +47,7 @@ class CanLink(Link):
         self._link_stats["echo"] = 0
 
     @classmethod
-    def from_config(cls, rig_cfg: RigConfig, role: Role = "pc") -> "CanLink":
+    def from_config(cls, rig_cfg: RigConfig, role: Role = "pc", cfg: object = None) -> "CanLink":
         return cls(rig_cfg.can, role)
 
     def _send_raw(self, unit: tuple[int, bytes]) -> None:

@@ -38,7 +38,7 @@ class SerialLink(Link):
         super().__init__(codec, role)
 
     @classmethod
-    def from_config(cls, rig_cfg: RigConfig, role: Role = "pc") -> "SerialLink":
+    def from_config(cls, rig_cfg: RigConfig, role: Role = "pc", cfg: object = None) -> "SerialLink":
         # The frames inside are the CAN protocol's, with the same IDs.
         return cls(rig_cfg.serial, role, rig_cfg.can.base_id, rig_cfg.can.node_id)
 
