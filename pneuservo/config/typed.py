@@ -71,7 +71,7 @@ def _check_bounds(value: float, meta: typing.Mapping[str, Any], path: str) -> No
         raise BuildError(path, f"must be <= {meta['le']}{unit}, got {value}")
 
 
-def _convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
+def convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
     origin = get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         options = get_args(tp)
@@ -79,7 +79,7 @@ def _convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> 
             return None
         inner = [o for o in options if o is not type(None)]
         if len(inner) == 1:
-            return _convert(inner[0], value, path, meta)
+            return convert(inner[0], value, path, meta)
         raise TypeError(f"unsupported config type {tp}")
     if origin is Literal:
         choices = get_args(tp)
@@ -93,10 +93,10 @@ def _convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> 
         if not isinstance(value, (list, tuple)):
             raise BuildError(path, f"must be a list, got {type(value).__name__}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, _join(path, i), meta) for i, v in enumerate(value))
+            return tuple(convert(args[0], v, _join(path, i), meta) for i, v in enumerate(value))
         if len(value) != len(args):
             raise BuildError(path, f"must have {len(args)} items, got {len(value)}")
-        return tuple(_convert(a, v, _join(path, i), meta) for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(convert(a, v, _join(path, i), meta) for i, (a, v) in enumerate(zip(args, value)))
     if dataclasses.is_dataclass(tp):
         return build(tp, value, path)
     if tp is bool:
@@ -146,7 +146,7 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
     for name, f in fields.items():
         sub = _join(path, name)
         if name in data:
-            kwargs[name] = _convert(hints[name], data[name], sub, f.metadata)
+            kwargs[name] = convert(hints[name], data[name], sub, f.metadata)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise BuildError(sub, "missing required key")
     try:
