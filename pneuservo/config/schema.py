@@ -12,6 +12,11 @@ from pneuservo.control.dsc import DSCGains
 from pneuservo.control.ffopid import FFOPIDGains
 from pneuservo.control.mdsc import MDSCGains
 from pneuservo.control.pid import PIDGains
+from pneuservo.daemon.drive import DriveConfig
+from pneuservo.daemon.server import DaemonConfig
+from pneuservo.daemon.rt import RealtimeConfig
+from pneuservo.daemon.supervisor import SafetyConfig
+from pneuservo.daemon.telemetry import TelemetryConfig
 from pneuservo.estimator import EstimatorParams
 from pneuservo.model import Coefficients, Physical
 from pneuservo.plant.linear import Mismatch
@@ -83,6 +88,11 @@ class Config:
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     rig: RigConfig = field(default_factory=RigConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    drive: DriveConfig = field(default_factory=DriveConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def check(self) -> None:
         dt = self.loop.period

@@ -1,0 +1,220 @@
+"""Command a running daemon over its Unix socket (status, enable, move, gains, record, ...).
+
+Positions in m (absolute, from the chamber-1 end), speeds in m/s, times in s: SI, as in
+the config. The daemon validates every request; a refusal prints its one-line reason and
+exits 1. Exit 2 if the daemon cannot be reached. --json prints the daemon's raw reply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from pneuservo.daemon.commands import COMMANDS, format_request
+from pneuservo.errors import CommandError
+
+WAIT_POLL = 0.05  # s between status polls of move --wait
+# A status published in the very cycle that ran the move still carries the previous step's
+# motion_done (the loop publishes after commands): count only those published this much
+# later than the move's reply (the loop publishes every 0.1 s).
+FRESH_AFTER = 0.01  # s
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--socket", metavar="PATH", help="the daemon's socket (default: from --config's daemon.socket)")
+    p.add_argument("--config", metavar="FILE", help="config file to take daemon.socket from")
+    p.add_argument("--json", action="store_true", help="print the raw JSON reply")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout (default 5 s)")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    for name in ("status", "enable", "disable", "quick-stop", "reset-fault", "faults", "reload"):
+        sub.add_parser(name, help=COMMANDS[name].doc)
+    move = sub.add_parser("move", help=COMMANDS["move"].doc)
+    move.add_argument("position", type=float, help="target [m], absolute")
+    for opt, unit in (("vmax", "m/s"), ("amax", "m/s^2"), ("jmax", "m/s^3"), ("tolerance", "m"), ("dwell", "s")):
+        move.add_argument(f"--{opt}", type=float, metavar=unit.upper().replace("^", ""), help=f"[{unit}]")
+    move.add_argument("--wait", action="store_true", help="return when the motion is complete")
+    move.add_argument("--wait-timeout", type=float, default=60.0, metavar="S", help="give up after (default 60 s)")
+    traj = sub.add_parser("trajectory", help=COMMANDS["trajectory"].doc)
+    traj.add_argument("spec", help="KIND:key=value,... e.g. sine:amplitude=0.05,frequency=1")
+    ctrl = sub.add_parser("controller", help=COMMANDS["controller"].doc)
+    ctrl.add_argument("kind")
+    gains = sub.add_parser("gains", help=COMMANDS["gains"].doc)
+    gains.add_argument("kind")
+    gains.add_argument("values", nargs="+", metavar="NAME=VALUE", help="value in YAML syntax, e.g. k1=80")
+    rec = sub.add_parser("record", help=COMMANDS["record"].doc)
+    rec.add_argument("action", choices=("start", "stop"))
+    rec.add_argument("path", nargs="?", help="recording file (relative: under telemetry.directory)")
+
+
+def request_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The request's args from the command line (the daemon validates them)."""
+    if args.cmd == "move":
+        out = {"position": args.position}
+        out.update({k: getattr(args, k) for k in ("vmax", "amax", "jmax", "tolerance", "dwell")
+                    if getattr(args, k) is not None})
+        return out
+    if args.cmd == "trajectory":
+        return {"spec": args.spec}
+    if args.cmd == "controller":
+        return {"kind": args.kind}
+    if args.cmd == "gains":
+        return {"kind": args.kind, "values": parse_values(args.values)}
+    if args.cmd == "record":
+        return {"action": args.action, **({"path": args.path} if args.path else {})}
+    return {}
+
+
+def parse_values(items: list[str]) -> dict[str, Any]:
+    from pneuservo.config.loader import parse_yaml
+
+    values: dict[str, Any] = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        if not eq or not key.strip():
+            raise CommandError(f"gains: expected NAME=VALUE, got {item!r}")
+        try:
+            values[key.strip()] = parse_yaml(raw)
+        except Exception:  # noqa: BLE001 - yaml's errors: one line is enough
+            raise CommandError(f"gains: {key.strip()}: value {raw!r} is not valid YAML") from None
+    return values
+
+
+def socket_path(args: argparse.Namespace) -> Path:
+    if args.socket:
+        return Path(args.socket)
+    from pneuservo.config.loader import load
+
+    return load(args.config).daemon.socket_path(server=False)
+
+
+class Client:
+    """One connection to the daemon: request() sends a line and returns the decoded reply."""
+
+    def __init__(self, path: Path, timeout: float) -> None:
+        self.path, self.timeout = path, timeout
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.settimeout(timeout)
+        try:
+            self.sock.connect(str(path))
+        except (FileNotFoundError, ConnectionRefusedError):
+            self.sock.close()
+            raise CommandError(f"the daemon is not running (nothing listens on {path})") from None
+        except PermissionError:
+            self.sock.close()
+            raise CommandError(f"permission denied on {path}: commanding needs the daemon's group") from None
+        except OSError as exc:
+            self.sock.close()
+            raise CommandError(f"cannot connect to {path}: {exc.strerror or exc}") from None
+        self.file = self.sock.makefile("rb")
+        self.next_id = 1
+
+    def request(self, name: str, args: dict | None = None) -> tuple[dict, bytes]:
+        req_id, self.next_id = self.next_id, self.next_id + 1
+        try:
+            self.sock.sendall(format_request(req_id, name, args))
+            line = self.file.readline()
+        except TimeoutError:
+            raise CommandError(f"{name}: no reply from the daemon within {self.timeout:g} s") from None
+        except OSError as exc:
+            raise CommandError(f"{name}: connection to the daemon lost: {exc.strerror or exc}") from None
+        if not line:
+            raise CommandError(f"{name}: the daemon closed the connection")
+        try:
+            reply = json.loads(line)
+        except ValueError:
+            raise CommandError(f"{name}: unreadable reply from the daemon: {line[:80]!r}") from None
+        if not isinstance(reply, dict) or reply.get("id") != req_id:
+            raise CommandError(f"{name}: reply for another request: {line[:80]!r}")
+        return reply, line
+
+    def close(self) -> None:
+        self.file.close()
+        self.sock.close()
+
+
+def fmt(value: Any) -> str:
+    if value == "" or value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.6g}" if math.isfinite(value) else str(value)
+    return str(value)
+
+
+def render(result: Any, indent: str = "") -> list[str]:
+    """Readable lines: 'key: value', nested mappings indented, lists of records one a line."""
+    lines: list[str] = []
+    if isinstance(result, dict):
+        for k, v in result.items():
+            if isinstance(v, dict) and v:
+                lines.append(f"{indent}{k}:")
+                lines += render(v, indent + "  ")
+            elif isinstance(v, list) and v and all(isinstance(i, dict) for i in v):
+                lines.append(f"{indent}{k}:")
+                lines += [f"{indent}  - " + ", ".join(f"{a}={fmt(b)}" for a, b in i.items()) for i in v]
+            elif isinstance(v, list):
+                lines.append(f"{indent}{k}: {', '.join(fmt(i) for i in v) or '-'}")
+            else:
+                lines.append(f"{indent}{k}: {fmt(v)}")
+    else:
+        lines.append(f"{indent}{fmt(result)}")
+    return lines
+
+
+def wait_motion(client: Client, timeout: float) -> tuple[bool, str]:
+    """Poll status until the move is complete; (done, reason it is not). Only a status the
+    loop published after the move's reply counts (the service caches it, 10 Hz)."""
+    since = time.monotonic()
+    deadline = since + timeout
+    while time.monotonic() < deadline:
+        reply, _ = client.request("status")
+        if not reply.get("ok"):
+            return False, reply.get("error", "status refused")
+        st = reply.get("result") or {}
+        age = st.get("age")
+        if isinstance(age, (int, float)) and time.monotonic() - age >= since + FRESH_AFTER:
+            if st.get("motion_done"):
+                return True, ""
+            if st.get("state") != "enabled":
+                return False, f"move: drive is {st.get('state')} ({st.get('fault_message') or 'no fault'})"
+        time.sleep(WAIT_POLL)
+    return False, f"move: not complete within {timeout:g} s"
+
+
+def main(args: argparse.Namespace) -> int:
+    client = Client(socket_path(args), args.timeout)
+    try:
+        return _run(client, args)
+    except BrokenPipeError:  # `ctl status | head`: the reader left, nothing is wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    finally:
+        client.close()
+
+
+def _run(client: Client, args: argparse.Namespace) -> int:
+    """Send the command, print the reply, wait for the motion if asked; the exit code."""
+    reply, line = client.request(args.cmd, request_args(args))
+    if not reply.get("ok"):
+        if args.json:
+            sys.stdout.write(line.decode(errors="replace"))
+        print(f"pneuservo ctl: {reply.get('error') or 'refused'}", file=sys.stderr)
+        return 1
+    if args.json:
+        sys.stdout.write(line.decode(errors="replace"))
+    else:
+        print("\n".join(render(reply.get("result") or {"ok": True})))
+    if args.cmd == "move" and args.wait:
+        done, why = wait_motion(client, args.wait_timeout)
+        if not done:
+            print(f"pneuservo ctl: {why}", file=sys.stderr)
+            return 1
+        if not args.json:
+            print("motion complete")
+    return 0

@@ -1,0 +1,51 @@
+"""Run the daemon: the 1 kHz control loop on the configured rig, with its command socket.
+
+On the built-in simulated rig (rig.backend: sim) it needs nothing else; -i/-c (or --serial)
+put it on a bus, e.g. next to `pneuservo sim-plant`. It starts disabled unless --enable is
+given; `pneuservo ctl` commands it while it runs. SIGTERM or SIGINT (or the end of
+--duration) puts the rig in its safe state and exits 0; SIGHUP reloads gains and limits
+from the config file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
+from pneuservo.cli.main import add_config_arguments
+from pneuservo.errors import CommandError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    add_bus_arguments(p)
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="take no real-time measures (SCHED_FIFO, mlockall, ...); the loop still keeps time")
+    p.add_argument("--socket", metavar="PATH", help="command socket path (default: daemon.socket)")
+    p.add_argument("--enable", action="store_true", help="enable the drive once the rig answers")
+    p.add_argument("--trajectory", metavar="SPEC",
+                   help="after enabling, run this trajectory relative to the start position "
+                        "(e.g. 'sine:amplitude=0.05,frequency=1'; implies --enable)")
+    p.add_argument("--record", metavar="PATH", help="record the telemetry of the whole run to PATH")
+
+
+def main(args: argparse.Namespace) -> int:
+    from pneuservo.config.loader import load
+    from pneuservo.daemon.commands import jsonable
+    from pneuservo.daemon.loop import run_loop
+
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise CommandError(f"--duration {args.duration}: must be a positive number of seconds")
+    cfg = apply_bus_arguments(load(args.config, args.overrides), args)
+    summary: dict = {}
+    try:
+        return run_loop(cfg, duration=args.duration, realtime=not args.no_realtime, socket=args.socket,
+                        enable=args.enable or args.trajectory is not None, trajectory=args.trajectory,
+                        record=args.record, config_path=args.config, overrides=tuple(args.overrides),
+                        summary=summary)
+    finally:
+        if summary:  # the run's final figures, one line, also when it stopped on an error
+            print(json.dumps(jsonable(summary)), flush=True)

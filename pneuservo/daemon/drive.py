@@ -1,0 +1,400 @@
+"""The drive: a CiA 402-style state machine around estimator, controllers and reference.
+
+States (docs/daemon.md): INIT -> DISABLED at the first valid sample -> ENABLED (tracking)
+-> QUICK_STOP (a jerk-limited stop of the reference, then DISABLED); FAULT is latched with
+the outputs safe until reset-fault (refused while the cause persists) -> DISABLED.
+
+``step(t, sample, overruns)`` is the whole control update of one cycle: estimate ->
+reference -> control -> clamp and slew -> supervise. It reuses one ``DriveOutput`` and one
+``Reference`` and allocates nothing but fault records. Positions in and out are the rig's
+absolute ones [m]; the controllers see positions relative to the position at enable, as in
+pneuservo.sim. The estimator runs on absolute positions in every state but INIT, fed the u
+actually applied (0 while the outputs are safe), so the estimates are live when disabled.
+
+Optional ``rig`` (a hal.rig.Rig): its DSP heartbeat and status feed the heartbeat and
+DSP-fault checks, reset-fault sends the DSP its reset request, and enable re-activates a
+rig that went inactive on its own sensor time-out. Without it those checks are off and the
+caller does both. The drive never writes to the rig: the loop does, from ``DriveOutput``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from hal.messages import DspState
+from hal.rig import RigState
+from pneuservo.config.typed import Invalid, spec, to_dict
+from pneuservo.control.base import Reference
+from pneuservo.daemon.reference import Mode, ReferenceGenerator, horizon
+from pneuservo.daemon.supervisor import (BLOCKS_ENABLE, BLOCKS_RESET, FaultCode, FaultLevel, FaultRecord,
+                                         Supervisor)
+from pneuservo.errors import CommandError
+from pneuservo.trajectory import Move
+
+if TYPE_CHECKING:
+    from pneuservo.config.schema import Config
+
+
+class DriveState(enum.Enum):
+    INIT = "init"
+    DISABLED = "disabled"
+    ENABLED = "enabled"
+    QUICK_STOP = "quick_stop"
+    FAULT = "fault"
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """'drive' section: the quick stop and the defaults of a move."""
+
+    quick_stop_deceleration: float = spec(2.0, gt=0, unit="m/s^2")
+    quick_stop_jerk: float = spec(200.0, gt=0, unit="m/s^3")
+    vmax: float = spec(0.2, gt=0, unit="m/s", doc="move default")
+    amax: float = spec(2.0, gt=0, unit="m/s^2", doc="move default")
+    jmax: float = spec(50.0, gt=0, unit="m/s^3", doc="move default")
+    tolerance: float = spec(0.001, gt=0, unit="m", doc="motion-complete band (move default)")
+    dwell: float = spec(0.05, ge=0, unit="s", doc="time inside the band (move default)")
+
+
+@dataclass(slots=True)
+class DriveOutput:
+    """One cycle's result; ``active`` False means the loop writes the safe output."""
+
+    u: float = 0.0
+    active: bool = False
+    x_ref: float = math.nan
+    x1: float = math.nan
+    x2: float = math.nan
+    x3: float = math.nan
+    state: DriveState = DriveState.INIT
+    fault: int = 0
+    motion_done: bool = False
+
+
+class Drive:
+    """See the module docstring. ``faults`` is the fault history (oldest first)."""
+
+    def __init__(self, cfg: "Config", dt: float, rig: Any = None) -> None:
+        from pneuservo.control import REGISTRY, make_controller
+        from pneuservo.daemon.commands import validate_gains  # here: commands imports the schema
+        from pneuservo.estimator import make_estimator
+
+        self._validate_gains = validate_gains
+
+        self.cfg, self.dt, self.rig = cfg, dt, rig
+        self.estimator = make_estimator(cfg)
+        self.controllers = {k: make_controller(cfg, k, dt) for k in REGISTRY}
+        self.kind = cfg.controller.kind
+        self.controller = self.controllers[self.kind]
+        self.supervisor = Supervisor(cfg.safety, dt, cfg.controller.limits)
+        self.faults: list[FaultRecord] = self.supervisor.history
+        d = cfg.drive
+        self.gen = ReferenceGenerator(cfg.safety.x_min, cfg.safety.x_max, d.quick_stop_deceleration,
+                                      d.quick_stop_jerk)
+        self.rel = Reference()  # the controller's reference: relative to x0
+        self.out = DriveOutput()
+        self.state = DriveState.INIT
+        self.latched: FaultRecord | None = None  # the fault that caused FAULT or the quick stop
+        self.x0 = 0.0  # position at enable
+        self.x = math.nan  # last valid measured position
+        self.x1 = self.x2 = self.x3 = math.nan
+        self.u = self.u_raw = 0.0
+        self.t = math.nan
+        self.tolerance, self.dwell = cfg.drive.tolerance, cfg.drive.dwell
+        self._band_since = math.nan
+        self._hb: Any = None
+        self._hb_t = math.nan
+
+    # -- the cycle ---------------------------------------------------------------------
+
+    def step(self, t: float, sample: Any, overruns: int = 0) -> DriveOutput:
+        """The control update of one cycle on ``sample`` (a hal.rig.Sample) at loop time t [s].
+
+        ``overruns`` is the loop's running total of overrun events (the supervisor counts
+        its increase over safety.overrun_window). Never raises: an exception inside becomes
+        an INTERNAL fault with the outputs safe."""
+        try:
+            return self._step(t, sample, overruns)
+        except Exception as exc:  # noqa: BLE001 - the loop must get a safe output, not a traceback
+            self.fault(t, FaultCode.INTERNAL, f"drive update failed: {type(exc).__name__}: {exc}")
+            return self._output(False)
+
+    def _step(self, t: float, s: Any, overruns: int) -> DriveOutput:
+        self.t = t
+        dt = self.dt
+        good = s.fresh and s.valid
+        if good:
+            self.x = s.x
+        if self.state is DriveState.INIT:
+            if not good:
+                return self._output(False)
+            self.state = DriveState.DISABLED
+            self.estimator.reset(s.x, 0.0)
+            self._hb_t = t
+        self.x1, self.x2, self.x3 = self.estimator.update(dt, s.x if good else math.nan, self.u, s.p1, s.p2)
+        active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
+        u_raw = 0.0
+        if active:
+            ref = self.gen.sample(t, dt)
+            rel = self.rel
+            rel.x, rel.v, rel.a, rel.j = ref.x - self.x0, ref.v, ref.a, ref.j
+            u_raw = self.controller.update(t, dt, self.x1 - self.x0, self.x2, self.x3, rel)
+            x_ref = ref.x
+        else:
+            x_ref = self.x
+        hb_age, dsp_fault = self._dsp(t)
+        sup = self.supervisor
+        rec = sup.check(t, s, x_ref, self.x1, self.x2, self.x3, u_raw, overruns, active, hb_age, dsp_fault)
+        if rec is not None:
+            self._react(t, rec)
+        if active and u_raw != u_raw and self.state is not DriveState.FAULT:  # NaN while the edge was used up
+            self.fault(t, FaultCode.NOT_FINITE, "non-finite controller output u", 2.0)
+        if active and self.gen.clipped and FaultCode.REFERENCE_CLIPPED not in sup.active:
+            sup.active.add(FaultCode.REFERENCE_CLIPPED)
+            sup.record(t, FaultCode.REFERENCE_CLIPPED,
+                       f"reference stopped at the software end positions [{self.gen.x_min:.6g}, "
+                       f"{self.gen.x_max:.6g}] m", x_ref)
+        elif not self.gen.clipped:
+            sup.active.discard(FaultCode.REFERENCE_CLIPPED)
+        if self.state is DriveState.QUICK_STOP and self.gen.finished:
+            self.state = DriveState.DISABLED
+        active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
+        self.u_raw = u_raw
+        self.u = sup.clamp_and_slew(u_raw, dt) if active else 0.0
+        if not active:
+            sup.reset_output(0.0)
+        return self._output(active)
+
+    def _output(self, active: bool) -> DriveOutput:
+        o = self.out
+        o.u, o.active, o.state = (self.u if active else 0.0), active, self.state
+        o.x_ref = self.gen.ref.x if active else self.x
+        o.x1, o.x2, o.x3 = self.x1, self.x2, self.x3
+        o.fault = int(self.latched.code) if self.latched is not None else 0
+        o.motion_done = active and self._motion_done()
+        return o
+
+    def _motion_done(self) -> bool:
+        g = self.gen
+        if g.mode is Mode.HOLD:
+            return True
+        if not g.finished or g.mode is Mode.STOP:
+            return False
+        target = g.target if g.mode is Mode.MOVE else g.ref.x
+        if abs(self.x - target) > self.tolerance:
+            self._band_since = math.nan
+            return False
+        if self._band_since != self._band_since:
+            self._band_since = self.t
+        return self.t - self._band_since >= self.dwell
+
+    def _dsp(self, t: float) -> tuple[float, int]:
+        """(heartbeat age [s], DSP fault code while it reports FAULT) from the attached rig."""
+        rig = self.rig
+        if rig is None:
+            return math.nan, 0
+        hb = rig.dsp_heartbeat
+        if hb is not self._hb:
+            self._hb, self._hb_t = hb, t
+        st = rig.dsp_status
+        code = (st.fault_code or -1) if st is not None and st.state == DspState.FAULT else 0
+        return t - self._hb_t, code
+
+    def _react(self, t: float, rec: FaultRecord) -> None:
+        if rec.level is FaultLevel.DISABLE:
+            if self.state is not DriveState.FAULT:
+                self.latched = rec
+                self.state = DriveState.FAULT
+                self.u = 0.0
+        elif rec.level is FaultLevel.STOP and self.state is DriveState.ENABLED:
+            self.latched = rec
+            self._quick_stop()
+
+    def _quick_stop(self) -> None:
+        d = self.cfg.drive
+        self.gen.stop(d.quick_stop_deceleration, d.quick_stop_jerk)
+        self.state = DriveState.QUICK_STOP
+
+    def fault(self, t: float, code: int, message: str, value: float = 0.0) -> None:
+        """An external fault (e.g. the loop caught a RigError): recorded, and acted on by level."""
+        self._react(t, self.supervisor.record(t, code, message, value))
+
+    # -- commands -----------------------------------------------------------------------
+
+    def command(self, t: float, cmd: Any) -> dict:
+        """Run one pneuservo.daemon.commands.Command; return its result or raise CommandError."""
+        handler = getattr(self, "_cmd_" + cmd.name.replace("-", "_"), None)
+        if handler is None:
+            raise CommandError(f"{cmd.name}: not a drive command")
+        return handler(t, cmd.name, cmd.args or {})
+
+    def _refuse_unless_enabled(self, name: str) -> None:
+        if self.state is not DriveState.ENABLED:
+            raise CommandError(f"{name}: drive is {self.state.value}, not enabled")
+
+    def _cmd_status(self, t: float, name: str, args: dict) -> dict:
+        return self.status()
+
+    def _cmd_faults(self, t: float, name: str, args: dict) -> dict:
+        return {"faults": [r.as_dict() for r in self.faults], "active": [r.as_dict() for r in self.active_faults()]}
+
+    def _cmd_enable(self, t: float, name: str, args: dict) -> dict:
+        if self.state is DriveState.ENABLED:
+            return self.status()
+        if self.state is not DriveState.DISABLED:
+            hint = ": reset-fault first" if self.state is DriveState.FAULT else ""
+            raise CommandError(f"{name}: drive is {self.state.value}{hint}")
+        blocking = self.supervisor.blocking(BLOCKS_ENABLE)
+        if blocking:
+            raise CommandError(f"{name}: refused while {blocking[0].message}")
+        rig = self.rig
+        if rig is not None and rig.state is RigState.INACTIVE:
+            rig.activate()  # the rig dropped to inactive on its own sensor time-out: re-arm it
+        x = self.x
+        self.x0 = x
+        self.estimator.reset(x, 0.0)
+        self.x1, self.x2, self.x3 = x, 0.0, 0.0
+        self.gen.hold(x)
+        rel = self.rel
+        rel.x, rel.v, rel.a, rel.j = 0.0, 0.0, 0.0, 0.0
+        self.controller.reset(0.0, 0.0, 0.0, rel, 0.0)
+        self.supervisor.reset_output(0.0)
+        self.latched = None
+        self.state = DriveState.ENABLED
+        return self.status()
+
+    def _cmd_disable(self, t: float, name: str, args: dict) -> dict:
+        if self.state in (DriveState.ENABLED, DriveState.QUICK_STOP):
+            self.state = DriveState.DISABLED
+            self.u = 0.0
+        return self.status()
+
+    def _cmd_quick_stop(self, t: float, name: str, args: dict) -> dict:
+        if self.state is DriveState.ENABLED:
+            self._quick_stop()
+        return self.status()
+
+    def _cmd_reset_fault(self, t: float, name: str, args: dict) -> dict:
+        if self.state is not DriveState.FAULT:
+            return self.status()
+        blocking = self.supervisor.blocking(BLOCKS_RESET)
+        if blocking:
+            raise CommandError(f"{name}: the cause persists: {blocking[0].message}")
+        if self.rig is not None:
+            self.rig.reset_fault()  # the DSP's latched fault; its flags clear in its next frames
+        self.latched = None
+        if math.isfinite(self.x):
+            self.estimator.reset(self.x, 0.0)  # an estimator gone non-finite starts afresh
+            self.state = DriveState.DISABLED
+        else:  # never had a valid sample: wait for one
+            self.state = DriveState.INIT
+        return self.status()
+
+    def _cmd_move(self, t: float, name: str, args: dict) -> dict:
+        self._refuse_unless_enabled(name)
+        target = float(args["position"])
+        reason = self.supervisor.refuse_target(name, target)
+        if reason:
+            raise CommandError(reason)
+        d = self.cfg.drive
+        opt = {k: float(args[k]) if args.get(k) is not None else getattr(d, k)
+               for k in ("vmax", "amax", "jmax", "tolerance", "dwell")}
+        try:
+            traj = Move(distance=target - self.gen.ref.x, vmax=opt["vmax"], amax=opt["amax"], jmax=opt["jmax"])
+        except Invalid as exc:
+            raise CommandError(f"{name}: {exc.reason}") from None
+        self.tolerance, self.dwell = opt["tolerance"], opt["dwell"]
+        self._band_since = math.nan
+        self.gen.start(t, traj, Mode.MOVE, target)
+        return {**self.status(), "duration": traj.duration}
+
+    def _cmd_trajectory(self, t: float, name: str, args: dict) -> dict:
+        self._refuse_unless_enabled(name)
+        traj = args.get("trajectory")
+        if traj is None:
+            from pneuservo import trajectory
+
+            traj = trajectory.parse(args["spec"])
+        base, span = self.gen.ref.x, horizon(traj)
+        if span is not None:
+            probe = Reference()
+            n = 400
+            for i in range(n + 1):
+                x = base + traj.sample_into(span * i / n, probe).x
+                if not self.supervisor.target_allowed(x):
+                    raise CommandError(self.supervisor.refuse_target(f"{name}: {traj.to_spec()}", x))
+        self.tolerance, self.dwell = self.cfg.drive.tolerance, self.cfg.drive.dwell
+        self._band_since = math.nan
+        self.gen.start(t, traj, Mode.TRAJECTORY)
+        return self.status()
+
+    def _cmd_controller(self, t: float, name: str, args: dict) -> dict:
+        kind = args["kind"]
+        if kind not in self.controllers:
+            raise CommandError(f"{name}: unknown kind {kind!r} (known: {', '.join(self.controllers)})")
+        if kind != self.kind:
+            new = self.controllers[kind]
+            if self.state in (DriveState.ENABLED, DriveState.QUICK_STOP):
+                new.reset(self.x1 - self.x0, self.x2, self.x3, self.rel, self.u)  # bumpless: u0 = u now
+            self.kind, self.controller = kind, new
+        return self.status()
+
+    def _cmd_gains(self, t: float, name: str, args: dict) -> dict:
+        kind = args.get("kind") or self.kind
+        if kind not in self.controllers:
+            raise CommandError(f"{name}: unknown kind {kind!r} (known: {', '.join(self.controllers)})")
+        values = args.get("values") or {}
+        gains = self._validate_gains(kind, values, current=self.cfg.controller.gains(kind), cfg=self.cfg)
+        self.controllers[kind].set_gains(gains)
+        self.cfg = dataclasses.replace(self.cfg, controller=dataclasses.replace(self.cfg.controller, **{kind: gains}))
+        return {"kind": kind, "gains": to_dict(gains)}
+
+    # -- reload and queries -------------------------------------------------------------
+
+    def apply_config(self, cfg: "Config") -> None:
+        """Reload gains, limits, safety and drive settings bumplessly; the running controller
+        kind and the estimator stay as they are."""
+        limits = cfg.controller.limits
+        for kind, ctrl in self.controllers.items():
+            if hasattr(ctrl, "set_limits"):
+                ctrl.set_limits(limits)
+            else:
+                ctrl.limits = limits
+            gains = cfg.controller.gains(kind)
+            if gains != self.cfg.controller.gains(kind):
+                ctrl.set_gains(gains)
+        self.supervisor.configure(cfg.safety, limits)
+        self.gen.limits(cfg.safety.x_min, cfg.safety.x_max, cfg.drive.quick_stop_deceleration,
+                        cfg.drive.quick_stop_jerk)
+        self.cfg = dataclasses.replace(cfg, estimator=self.cfg.estimator)
+
+    def active_faults(self) -> list[FaultRecord]:
+        """The latched fault (if any), then every condition that holds now."""
+        recs = self.supervisor.active_records()
+        if self.latched is not None and self.latched not in recs:
+            recs.insert(0, self.latched)
+        return recs
+
+    @property
+    def fault_count(self) -> int:
+        """Faults ever recorded (the history keeps the newest ones): for the loop's events."""
+        return self.supervisor.count
+
+    def status(self) -> dict:
+        g = self.gen
+        return {"state": self.state.value, "controller": self.kind, "mode": g.mode.value,
+                "fault": int(self.latched.code) if self.latched is not None else 0,
+                "fault_message": self.latched.message if self.latched is not None else "",
+                "active_faults": [r.code.name.lower() for r in self.active_faults()],
+                "x": self.x, "x_ref": self.out.x_ref, "target": g.target, "u": self.u,
+                "x1": self.x1, "x2": self.x2, "x3": self.x3, "motion_done": self.out.motion_done}
+
+    def signals(self) -> dict[str, float]:
+        sig = {"x": self.x, "x_ref": self.out.x_ref, "u": self.u, "u_raw": self.u_raw, "x0": self.x0}
+        sig.update({f"ctrl.{k}": float(v) for k, v in self.controller.signals().items()})
+        sig.update({f"est.{k}": float(v) for k, v in self.estimator.signals().items()})
+        return sig

@@ -1,0 +1,345 @@
+"""The service process: the command socket, reload, the telemetry writer, the logs.
+
+It runs beside the loop (spawned by it, see pneuservo.daemon.loop) and does everything that
+may block or allocate, so the loop never has to. One thread, one selector:
+
+- a Unix stream socket (path, mode and group from the 'daemon' section; mode 0660 by
+  default, so only the service's group can command), bound under a umask so it never
+  exists with wider permissions; a stale socket file is replaced, a live one refuses the
+  start (another daemon is listening);
+- line-delimited JSON requests (commands.parse_request), validated here: the loop only ever
+  sees typed Commands. Replies go back by the client's id; a loop that does not answer
+  within daemon.reply_timeout gets the client a timeout error. 'status' is answered from
+  the loop's latest published status, 'record' and 'reload' here, so replies to pipelined
+  requests can come out of order: a client matches them by id;
+- reload (the 'reload' command, SIGHUP to this process, or the loop's forwarded SIGHUP):
+  the file is loaded and validated whole; an invalid one is refused with its one-line
+  reason and nothing changes, a valid one goes to the loop as Command('reload', {'config'});
+- the telemetry Writer drains the shared-memory ring into .npy recordings;
+- the loop's events are logged through pneuservo.logs.
+
+It exits when the loop side closes (EOF on the pipes), after draining the ring into the
+recording and answering what is still pending.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+from pneuservo.config.schema import Config
+from pneuservo.daemon.commands import Command, RequestError, format_reply, parse_request
+from pneuservo.daemon.ipc import LoopEnd, ServiceEnd, ServiceError
+from pneuservo.daemon.server import Client, SocketServer, bind_socket
+from pneuservo.errors import ConfigError
+
+TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
+
+
+@dataclasses.dataclass
+class Pending:
+    """A command sent to the loop, waiting for its answer."""
+
+    client: Client | None  # None: the service's own (SIGHUP reload)
+    client_id: Any
+    cmd: Command
+    deadline: float
+
+
+class Service(SocketServer):
+    """The service's state; ``run()`` serves until the loop side closes."""
+
+    def __init__(self, end: ServiceEnd, cfg: Config, config_path: str | None = None,
+                 overrides: tuple[str, ...] = (), record: str | None = None) -> None:
+        from pneuservo import logs
+
+        super().__init__(cfg.daemon)
+        self.end, self.cfg, self.config_path, self.overrides = end, cfg, config_path, tuple(overrides)
+        self.log = logs.get_logger("service")
+        self.pending: dict[int, Pending] = {}
+        self.expired: dict[int, Pending] = {}  # timed out: a late answer still updates our view
+        self.next_id = 1
+        self.writer: Any = None
+        self.reload_flag = False
+        self.term_at = 0.0
+        self.record_at_start = record
+        self.token_file: Path | None = None  # pneuservo.view.token: the browser's command token
+        self.token = ""
+
+    # --- requests -----------------------------------------------------------------------
+
+    def on_line(self, client: Client, line: bytes) -> None:
+        try:
+            req_id, cmd = parse_request(line, self.dcfg.max_line, self.cfg)
+        except RequestError as exc:
+            client.send(format_reply(exc.req_id, False, error=str(exc)))
+            return
+        if cmd.name == "status":
+            self.reply_status(client, req_id)
+        elif cmd.name == "record":
+            ok, result = self.record(cmd.args["action"], cmd.args["path"], from_client=True)
+            client.send(format_reply(req_id, ok, result if ok else None, "" if ok else result))
+        elif cmd.name == "reload":
+            self.reload(client, req_id)
+        else:
+            self.forward(client, req_id, cmd)
+
+    def forward(self, client: Client | None, client_id: Any, cmd: Command) -> None:
+        if self.term_at:
+            self.answer(client, client_id, False, error=f"{cmd.name}: the daemon is stopping")
+            return
+        iid, self.next_id = self.next_id, self.next_id + 1
+        if not self.end.send_command(iid, cmd):
+            self.answer(client, client_id, False, error=f"{cmd.name}: the loop is not taking commands")
+            return
+        self.pending[iid] = Pending(client, client_id, cmd, time.monotonic() + self.dcfg.reply_timeout)
+        if client is not None:
+            client.waiting += 1
+
+    def answer(self, client: Client | None, client_id: Any, ok: bool, result: Any = None,
+               error: str = "") -> None:
+        if client is not None:
+            client.send(format_reply(client_id, ok, result, error))
+        elif not ok:
+            self.log.error("reload_refused", error=error)
+
+    def on_reply(self, iid: Any, ok: bool, result: Any, error: str) -> None:
+        p = self.pending.pop(iid, None)
+        late = p is None
+        if late:
+            p = self.expired.pop(iid, None)
+            self.log.warning("late_reply", id=iid, cmd=getattr(p, "cmd", Command("?")).name, ok=ok, error=error)
+            if p is None:
+                return
+        elif p.client is not None:
+            p.client.waiting -= 1
+        if ok and p.cmd.name == "reload":
+            self.cfg = p.cmd.args["config"]
+            self.log.info("reloaded", file=str(self.config_path or "default"))
+        elif ok and p.cmd.name == "gains":  # the next partial gains merge over these
+            controller = dataclasses.replace(self.cfg.controller, **{p.cmd.args["kind"]: p.cmd.args["gains"]})
+            self.cfg = dataclasses.replace(self.cfg, controller=controller)
+        if not late:
+            self.answer(p.client, p.client_id, ok, result, error)
+
+    def expire(self, now: float) -> None:
+        for iid in [i for i, p in self.pending.items() if p.deadline <= now]:
+            p = self.expired[iid] = self.pending.pop(iid)
+            if len(self.expired) > 1000:  # a loop that never answers: forget the oldest
+                del self.expired[next(iter(self.expired))]
+            if p.client is not None:
+                p.client.waiting -= 1
+            self.answer(p.client, p.client_id, False,
+                        error=f"{p.cmd.name}: no answer from the loop within {self.dcfg.reply_timeout:g} s")
+
+    def reply_status(self, client: Client, req_id: Any) -> None:
+        st = self.end.last_status
+        if st is None:
+            client.send(format_reply(req_id, False, error="status: the loop has not published a status yet"))
+            return
+        extra = {"age": time.monotonic() - self.end.status_time,
+                 "service": {"clients": len(self.clients), "pending": len(self.pending),
+                             "recording": str(self.writer.path) if self.writer is not None else None,
+                 "telemetry": self.end.ring_name, "token_file": str(self.token_file or "")}}
+        client.send(format_reply(req_id, True, {**st, **extra}))
+
+    # --- reload and recording -----------------------------------------------------------
+
+    def reload(self, client: Client | None, client_id: Any = None) -> None:
+        from pneuservo.config.loader import load
+
+        try:
+            new = load(self.config_path, self.overrides)
+        except ConfigError as exc:
+            self.answer(client, client_id, False, error=f"reload: refused, nothing changed: {exc}")
+            return
+        changed = [f.name for f in dataclasses.fields(new.daemon) if f.name != "socket"
+                   and getattr(new.daemon, f.name) != getattr(self.cfg.daemon, f.name)]
+        if changed:
+            self.log.warning("reload_daemon_section_ignored", keys=changed, reason="applies at the next start")
+        new = dataclasses.replace(new, daemon=self.cfg.daemon)
+        self.log.info("reload", file=str(self.config_path or "default"))
+        self.forward(client, client_id, Command("reload", {"config": new}))
+
+    def record(self, action: str, path: str | None, from_client: bool = False) -> tuple[bool, Any]:
+        """Start or stop the Writer; (True, result) or (False, one-line reason)."""
+        from pneuservo.daemon import telemetry
+
+        tcfg = self.cfg.telemetry
+        if action == "stop":
+            if self.writer is None:
+                return False, "record: not recording"
+            w, self.writer = self.writer, None
+            try:
+                w.close()
+            except OSError as exc:
+                return False, f"record: {w.path}: {exc.strerror or exc}"
+            result = {"path": str(w.path), "paths": [str(p) for p in w.paths], "records": w.records,
+                      "lost": w.lost}
+            self.log.info("record_stop", **result)
+            return True, result
+        if self.writer is not None:
+            return False, f"record: already recording to {self.writer.path}"
+        directory = Path(tcfg.directory)
+        if path is None:
+            target = directory / time.strftime("run-%Y%m%d-%H%M%S.npy")
+        else:  # a client's relative path stays under the telemetry directory
+            target = directory / path if from_client else Path(path)
+        try:
+            ring = self.end.telemetry
+            if ring is None:
+                return False, "record: this daemon has no telemetry ring"
+            self.writer = telemetry.Writer(target, ring, rotate_bytes=tcfg.rotate_bytes,
+                                           rotate_seconds=tcfg.rotate_seconds,
+                                           flush_interval=tcfg.flush_interval, fsync=tcfg.fsync)
+        except (OSError, telemetry.TelemetryError) as exc:
+            return False, f"record: cannot record to {target}: {getattr(exc, 'strerror', None) or exc}"
+        self.log.info("record_start", path=str(self.writer.path))
+        return True, {"path": str(self.writer.path), "recording": True}
+
+    def drain(self) -> None:
+        try:
+            self.writer.poll()
+        except OSError as exc:  # e.g. a full disk: the recording ends, the daemon goes on
+            self.log.error("record_failed", path=str(self.writer.path), error=exc.strerror or str(exc))
+            self.writer = None
+
+    # --- messages from the loop ---------------------------------------------------------
+
+    def on_loop(self, msgs: list[tuple]) -> None:
+        for m in msgs:
+            if m[0] == "reply":
+                self.on_reply(*m[1:])
+            elif m[0] == "event":
+                self.log_event(m[1], m[3])
+            elif m[0] == "reload":
+                self.reload(None)
+
+    def log_event(self, name: str, fields: dict) -> None:
+        reserved = {"event", "level", "logger", "timestamp"}
+        kv = {(f"{k}_" if k in reserved else str(k)): v for k, v in fields.items()}
+        level = str(fields.get("level", ""))
+        if level == "disable" or name.endswith(("_error", "_failed")):
+            self.log.error(name, **kv)
+        elif level in ("stop", "warning") or "fault" in name or name.endswith("_refused"):
+            self.log.warning(name, **kv)
+        else:
+            self.log.info(name, **kv)
+
+    def write_token(self) -> None:
+        """The browser view's command token (pneuservo.view.token), new at each start."""
+        from pneuservo.view.token import token_path, write_token
+
+        self.token_file = token_path(self.dcfg, self.path)
+        try:
+            self.token = write_token(self.token_file, self.dcfg.group)
+        except (OSError, KeyError) as exc:
+            self.close()
+            raise ServiceError(f"cannot write the command token {self.token_file}: {exc}") from None
+
+    # --- the selector loop --------------------------------------------------------------
+
+    def on_signal(self, signum: int) -> None:
+        if signum == signal.SIGHUP:
+            self.reload_flag = True
+        elif signum == signal.SIGTERM and not self.term_at:
+            # the loop stops us by closing the pipes; SIGTERM (systemd's to the whole group)
+            # only bounds the wait for that
+            self.term_at = time.monotonic() + TERM_GRACE
+
+    def run(self) -> int:
+        if self.record_at_start or self.cfg.telemetry.enabled:
+            ok, result = self.record("start", self.record_at_start)
+            if not ok:
+                self.log.error("record_failed", error=result)
+        while True:
+            now = time.monotonic()
+            timeout = 0.05 if (self.writer is not None or self.end.pending) else 0.5
+            if self.pending:
+                timeout = max(0.0, min(timeout, min(p.deadline for p in self.pending.values()) - now))
+            self.serve(timeout, self.end.read_fds())
+            self.end.flush()
+            self.on_loop(self.end.receive())
+            if self.reload_flag:
+                self.reload_flag = False
+                self.reload(None)
+            self.expire(time.monotonic())
+            if self.writer is not None:
+                self.drain()
+            if self.end.closed or (self.term_at and time.monotonic() > self.term_at):
+                return self.finish()
+
+    def finish(self) -> int:
+        self.on_loop(self.end.receive())
+        for iid in list(self.pending):
+            self.on_reply(iid, False, None, f"{self.pending[iid].cmd.name}: the loop stopped")
+        if self.writer is not None:
+            self.record("stop", None)
+        if self.token_file is not None:
+            from pneuservo.view.token import remove_token
+
+            remove_token(self.token_file, self.token)
+        self.close()
+        self.end.close()
+        self.log.info("service_stopped")
+        return 0
+
+
+def spawn(loop_end: LoopEnd, service_end: ServiceEnd, cfg: Config, config_path: str | None = None,
+          overrides: tuple[str, ...] = (), record: str | None = None,
+          timeout: float = 30.0) -> multiprocessing.process.BaseProcess:
+    """Start the service process (spawn context), close this process's copies of its pipe
+    ends (so each side sees EOF when the other exits) and wait for it to listen. Raises
+    ServiceError, with the service's reason, if it could not (the process is reaped)."""
+    proc = multiprocessing.get_context("spawn").Process(
+        target=main, name="pneuservo-service", args=(service_end, cfg),
+        kwargs={"config_path": config_path, "overrides": tuple(overrides), "record": record})
+    proc.start()
+    service_end.close()
+    try:
+        loop_end.wait_service(timeout)
+    except ServiceError:
+        proc.join(2.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        raise
+    return proc
+
+
+def _ignore_inherited_signals() -> None:
+    # Ctrl-C reaches the whole process group: the loop handles it and then closes us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def main(end: ServiceEnd, cfg: Config, config_path: str | None = None, overrides: tuple[str, ...] = (),
+         record: str | None = None) -> int:
+    """The service process's entry point (a multiprocessing 'spawn' target)."""
+    from pneuservo import logs
+
+    _ignore_inherited_signals()
+    logs.configure()
+    log = logs.get_logger("service")
+    try:
+        service = Service(end, cfg, config_path, overrides, record)
+        service.listen(*bind_socket(cfg.daemon))
+        service.write_token()
+    except ServiceError as exc:
+        log.error("service_failed", error=str(exc))
+        end.hello(False, str(exc))
+        end.flush()
+        end.close()
+        return 1
+    end.hello(True, str(service.path))
+    log.info("listening", socket=str(service.path), mode=f"{cfg.daemon.mode:#o}", pid=os.getpid())
+    try:
+        return service.run()
+    except Exception:  # a bug here must leave a trace in the journal, and free the socket
+        log.exception("service_crashed")
+        service.close()
+        return 1

@@ -1,0 +1,351 @@
+"""The safety supervisor: every check the drive makes, its fault codes, levels and history.
+
+Pure and steppable: ``check`` takes the time as an argument and never reads a clock, so a
+test drives it cycle by cycle. Each check is a condition evaluated every cycle; a fault is
+recorded on the condition's rising edge only (a persisting cause makes one record, not one
+per millisecond), and ``active`` holds the conditions true now, which is what
+``reset-fault`` and ``enable`` are refused on.
+
+Levels (docs/daemon.md): ``warning`` is recorded only; ``stop`` makes an enabled drive
+quick-stop, then DISABLED; ``disable`` puts the outputs safe at once and latches FAULT.
+
+Positions are the rig's absolute positions [m] from the chamber-1 end; pressures [Pa abs].
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from hal.messages import Status
+from pneuservo.config.typed import Invalid, spec
+from pneuservo.control.base import OutputLimits
+
+HISTORY = 256  # fault records kept; older ones are dropped
+
+
+class FaultCode(enum.IntEnum):
+    """Fault codes: 1xx sensor, 2xx DSP, 3xx motion, 4xx loop and control."""
+
+    NONE = 0
+    SENSOR_STALE = 101  # value: sample age [s]
+    SENSOR_RANGE = 102  # value: the position reading [m] (non-finite or outside the rig's range)
+    SENSOR_STUCK = 103  # value: seconds the reading has not changed
+    PRESSURE = 104  # value: the higher chamber pressure [Pa abs]
+    DSP_HEARTBEAT = 201  # value: heartbeat age [s]
+    DSP_WATCHDOG = 202
+    DSP_SENSOR_FAULT = 203
+    DSP_OVERPRESSURE = 204
+    DSP_END_STOP = 205
+    DSP_REBOOTED = 206
+    DSP_FAULT = 207  # value: the DSP's fault code (DspStatus.fault_code)
+    DSP_CMD_REJECTED = 208
+    END_POSITION = 301  # value: measured position [m]
+    FOLLOWING_ERROR = 302  # value: x_ref - x [m]
+    REFERENCE_CLIPPED = 303  # value: the unclipped reference [m]
+    NOT_FINITE = 401  # value: 1 estimate, 2 command
+    OVERRUN_RATE = 402  # value: overruns in the window
+    RIG_ERROR = 403  # external: the loop caught a RigError
+    INTERNAL = 404  # external: an exception in the drive's update
+    # aliases (same codes) under the names pneuservo.daemon.loop looks up
+    SENSOR_TIMEOUT = 403
+    NAN_GUARD = 401
+
+
+class FaultLevel(enum.Enum):
+    WARNING = "warning"
+    STOP = "stop"
+    DISABLE = "disable"
+
+
+SEVERITY = {FaultLevel.WARNING: 0, FaultLevel.STOP: 1, FaultLevel.DISABLE: 2}
+
+# Conditions that block reset-fault while they hold: causes the PC itself measures. The
+# DSP's latched flags are cleared by the reset request itself (they block enable instead);
+# the rest are events (they hold only while enabled, or are transient).
+BLOCKS_RESET = frozenset({FaultCode.SENSOR_STALE, FaultCode.SENSOR_RANGE, FaultCode.PRESSURE,
+                          FaultCode.DSP_HEARTBEAT})
+BLOCKS_ENABLE = BLOCKS_RESET | {FaultCode.DSP_SENSOR_FAULT, FaultCode.DSP_OVERPRESSURE, FaultCode.DSP_FAULT}
+
+
+@dataclass(frozen=True, slots=True)
+class FaultRecord:
+    """One fault: when [s, loop time], what, how bad, why, and the value that tripped it."""
+
+    t: float
+    code: FaultCode
+    level: FaultLevel
+    message: str
+    value: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"t": self.t, "code": int(self.code), "name": self.code.name.lower(),
+                "level": self.level.value, "message": self.message, "value": self.value}
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Thresholds of the supervisor ('safety' section). 0 switches a time-based check off
+    where the doc says so."""
+
+    x_min: float = spec(0.005, ge=0, unit="m", doc="software end position, low (absolute)")
+    x_max: float = spec(0.295, gt=0, unit="m", doc="software end position, high (absolute)")
+    x_margin: float = spec(0.003, ge=0, unit="m",
+                           doc="the measured position may pass the end positions by this much")
+    end_position_level: Literal["stop", "disable"] = "stop"
+    slew_rate: float = spec(1e8, gt=0, unit="Pa/s", doc="largest rate of change of u")
+    following_error: float = spec(0.02, gt=0, unit="m")
+    following_time: float = spec(0.2, ge=0, unit="s", doc="the error must exceed the limit this long")
+    following_level: Literal["stop", "disable"] = "disable"
+    sensor_timeout: float = spec(0.01, gt=0, le=10, unit="s", doc="largest sample age")
+    heartbeat_timeout: float = spec(0.35, gt=0, le=60, unit="s", doc="largest age of the DSP's heartbeat")
+    p_max: float = spec(7.5e5, gt=0, unit="Pa abs", doc="largest chamber pressure")
+    stuck_time: float = spec(0.5, ge=0, unit="s",
+                             doc="an unchanged position reading this long while enabled is a stuck "
+                                 "sensor (needs sensor noise above its resolution); 0 = off")
+    overrun_max: int = spec(20, ge=1, doc="overruns allowed per window")
+    overrun_window: float = spec(1.0, gt=0, le=60, unit="s")
+
+    def check(self) -> None:
+        if self.x_max <= self.x_min:
+            raise Invalid("x_max", f"must be greater than x_min ({self.x_min} m)")
+
+
+_FIXED_LEVELS = {
+    FaultCode.SENSOR_STALE: FaultLevel.DISABLE, FaultCode.SENSOR_RANGE: FaultLevel.DISABLE,
+    FaultCode.SENSOR_STUCK: FaultLevel.DISABLE, FaultCode.PRESSURE: FaultLevel.DISABLE,
+    FaultCode.DSP_HEARTBEAT: FaultLevel.DISABLE, FaultCode.DSP_WATCHDOG: FaultLevel.DISABLE,
+    FaultCode.DSP_SENSOR_FAULT: FaultLevel.DISABLE, FaultCode.DSP_OVERPRESSURE: FaultLevel.DISABLE,
+    FaultCode.DSP_END_STOP: FaultLevel.STOP, FaultCode.DSP_REBOOTED: FaultLevel.DISABLE,
+    FaultCode.DSP_FAULT: FaultLevel.DISABLE, FaultCode.DSP_CMD_REJECTED: FaultLevel.WARNING,
+    FaultCode.REFERENCE_CLIPPED: FaultLevel.WARNING, FaultCode.NOT_FINITE: FaultLevel.DISABLE,
+    FaultCode.OVERRUN_RATE: FaultLevel.STOP, FaultCode.RIG_ERROR: FaultLevel.DISABLE,
+    FaultCode.INTERNAL: FaultLevel.DISABLE,
+}
+
+_OVERRUN_BUCKETS = 10
+_DSP_FLAGS = ((Status.WATCHDOG, FaultCode.DSP_WATCHDOG), (Status.OVERPRESSURE, FaultCode.DSP_OVERPRESSURE),
+              (Status.END_STOP, FaultCode.DSP_END_STOP), (Status.REBOOTED, FaultCode.DSP_REBOOTED),
+              (Status.CMD_REJECTED, FaultCode.DSP_CMD_REJECTED))
+
+
+def _finite(v: float) -> bool:
+    return v == v and v != math.inf and v != -math.inf
+
+
+class Supervisor:
+    """The checks of one drive; see the module docstring. ``history`` is the fault history."""
+
+    def __init__(self, cfg: SafetyConfig, dt: float, limits: OutputLimits | None = None) -> None:
+        self.dt = dt
+        self.history: list[FaultRecord] = []
+        self.count = 0  # records ever made
+        self.active: set[FaultCode] = set()
+        self.latest: dict[FaultCode, FaultRecord] = {}
+        self.u_prev = 0.0
+        self._started = False
+        self._fe_since = math.nan
+        self._stuck_x = math.nan
+        self._stuck_since = math.nan
+        self._overruns_last = 0
+        self._buckets = [0] * _OVERRUN_BUCKETS
+        self._bucket = 0
+        self._overrun_sum = 0
+        self.configure(cfg, limits)
+
+    def configure(self, cfg: SafetyConfig, limits: OutputLimits | None = None) -> None:
+        """New thresholds (reload); the state of every check is kept."""
+        self.cfg = cfg
+        if limits is not None:
+            self.limits = limits
+        elif not hasattr(self, "limits"):
+            self.limits = OutputLimits()
+        self.levels = dict(_FIXED_LEVELS)
+        self.levels[FaultCode.END_POSITION] = FaultLevel(cfg.end_position_level)
+        self.levels[FaultCode.FOLLOWING_ERROR] = FaultLevel(cfg.following_level)
+        self._bucket_len = cfg.overrun_window / _OVERRUN_BUCKETS
+
+    # -- the command path ------------------------------------------------------------
+
+    def reset_output(self, u0: float = 0.0) -> None:
+        """The output the slew limit starts from (0 after a safe output: the regulator at 0)."""
+        self.u_prev = u0
+
+    def clamp_and_slew(self, u: float, dt: float) -> float:
+        """u clamped to the controller's limits and to +-slew_rate*dt from the last output;
+        a NaN (which ``check`` reports) becomes 0, so it never reaches the rig or the slew state."""
+        u = self.limits.clamp(u) if u == u else 0.0
+        du = self.cfg.slew_rate * dt
+        lo, hi = self.u_prev - du, self.u_prev + du
+        u = lo if u < lo else hi if u > hi else u
+        self.u_prev = u
+        return u
+
+    def target_allowed(self, x: float) -> bool:
+        return self.cfg.x_min <= x <= self.cfg.x_max
+
+    def refuse_target(self, name: str, x: float) -> str:
+        """The one-line reason a target is refused, or '' if it is inside the end positions."""
+        if self.target_allowed(x):
+            return ""
+        return (f"{name}: position {x:.6g} m is outside the software end positions "
+                f"[{self.cfg.x_min:.6g}, {self.cfg.x_max:.6g}] m")
+
+    # -- the checks ------------------------------------------------------------------
+
+    def check(self, t: float, sample, x_ref: float, x1: float, x2: float, x3: float, u: float,
+              overruns: int = 0, enabled: bool = False, heartbeat_age: float = math.nan,
+              dsp_fault: int = 0) -> FaultRecord | None:
+        """Evaluate every check on this cycle; return the most severe new fault, or None.
+
+        ``sample`` is a hal.rig.Sample; x_ref, x1..x3 absolute [m, m/s, m/s^2]; u the
+        controller's raw output [Pa] (NaN-checked only while ``enabled``); ``overruns`` the
+        loop's running total of overrun events (the increase is counted); heartbeat_age [s]
+        NaN when unknown; dsp_fault the DspStatus fault code while the DSP reports FAULT.
+        All new faults go into the history.
+        """
+        c = self.cfg
+        worst: FaultRecord | None = None
+        x = sample.x
+        age = sample.age
+        worst = self._cond(worst, FaultCode.SENSOR_STALE, age > c.sensor_timeout, t, age)
+        bad = not _finite(x) or (sample.fresh and not sample.valid)
+        worst = self._cond(worst, FaultCode.SENSOR_RANGE, bad, t, x)
+        p = sample.p1 if sample.p1 > sample.p2 else sample.p2
+        worst = self._cond(worst, FaultCode.PRESSURE, p > c.p_max, t, p)
+        status = sample.status
+        if not self._started:
+            # the first frames after power-up carry REBOOTED: that boot is not a fault
+            self._started = True
+            if status & Status.REBOOTED:
+                self.active.add(FaultCode.DSP_REBOOTED)
+        for flag, code in _DSP_FLAGS:
+            worst = self._cond(worst, code, bool(status & flag), t, 0.0)
+        dsp_sensor = bool(status & Status.SENSOR_FAULT) and not bad
+        worst = self._cond(worst, FaultCode.DSP_SENSOR_FAULT, dsp_sensor, t, 0.0)
+        worst = self._cond(worst, FaultCode.DSP_FAULT, dsp_fault != 0, t, float(dsp_fault))
+        hb = heartbeat_age > c.heartbeat_timeout
+        worst = self._cond(worst, FaultCode.DSP_HEARTBEAT, hb, t, heartbeat_age)
+        outside = _finite(x) and not (c.x_min - c.x_margin <= x <= c.x_max + c.x_margin)
+        worst = self._cond(worst, FaultCode.END_POSITION, outside, t, x)
+        worst = self._cond(worst, FaultCode.FOLLOWING_ERROR, self._following(t, x_ref - x, enabled), t,
+                           x_ref - x)
+        worst = self._cond(worst, FaultCode.SENSOR_STUCK, self._stuck(t, x, sample.fresh, enabled), t,
+                           t - self._stuck_since)
+        nf = 0.0 if _finite(x1) and _finite(x2) and _finite(x3) else 1.0
+        if enabled and not _finite(u):
+            nf = 2.0
+        worst = self._cond(worst, FaultCode.NOT_FINITE, nf != 0.0, t, nf)
+        n = self._overrun_count(t, overruns)
+        worst = self._cond(worst, FaultCode.OVERRUN_RATE, n > c.overrun_max, t, float(n))
+        return worst
+
+    def _following(self, t: float, e: float, enabled: bool) -> bool:
+        if not enabled or not abs(e) > self.cfg.following_error:
+            self._fe_since = math.nan
+            return False
+        if self._fe_since != self._fe_since:
+            self._fe_since = t
+        return t - self._fe_since >= self.cfg.following_time
+
+    def _stuck(self, t: float, x: float, fresh: bool, enabled: bool) -> bool:
+        if not enabled or self.cfg.stuck_time <= 0:
+            self._stuck_since = math.nan
+            return False
+        if x != self._stuck_x or self._stuck_since != self._stuck_since:
+            self._stuck_x = x
+            self._stuck_since = t
+            return False
+        return fresh and t - self._stuck_since >= self.cfg.stuck_time
+
+    def _overrun_count(self, t: float, total: int) -> int:
+        """Overruns in the last window (fixed buckets: no allocation)."""
+        delta = total - self._overruns_last
+        self._overruns_last = total
+        if delta < 0:  # the loop restarted its count
+            delta = 0
+        k = int(t / self._bucket_len) if _finite(t) else self._bucket
+        b = self._buckets
+        if k != self._bucket:
+            for i in range(self._bucket + 1, min(k, self._bucket + _OVERRUN_BUCKETS) + 1):
+                j = i % _OVERRUN_BUCKETS
+                self._overrun_sum -= b[j]
+                b[j] = 0
+            if k < self._bucket:  # time went back (a new clock): start over
+                b[:] = [0] * _OVERRUN_BUCKETS
+                self._overrun_sum = 0
+            self._bucket = k
+        if delta:
+            b[k % _OVERRUN_BUCKETS] += delta
+            self._overrun_sum += delta
+        return self._overrun_sum
+
+    def _cond(self, worst: FaultRecord | None, code: FaultCode, on: bool, t: float,
+              value: float) -> FaultRecord | None:
+        """Track one condition; on its rising edge record a fault and keep the worst."""
+        active = self.active
+        if not on:
+            if code in active:
+                active.discard(code)
+            return worst
+        if code in active:
+            return worst
+        active.add(code)
+        rec = self.record(t, code, self._message(code, value), value)
+        if worst is None or SEVERITY[rec.level] > SEVERITY[worst.level]:
+            return rec
+        return worst
+
+    def record(self, t: float, code: FaultCode | int, message: str, value: float = 0.0,
+               level: FaultLevel | None = None) -> FaultRecord:
+        """Put one fault into the history (the checks' and the external ones)."""
+        try:
+            code = FaultCode(code)
+        except ValueError:
+            code = FaultCode.INTERNAL
+        rec = FaultRecord(t, code, level or self.levels.get(code, FaultLevel.DISABLE), message, value)
+        self.history.append(rec)
+        self.count += 1
+        self.latest[code] = rec
+        if len(self.history) > HISTORY:
+            del self.history[: len(self.history) - HISTORY]
+        return rec
+
+    def _message(self, code: FaultCode, v: float) -> str:
+        c = self.cfg
+        F = FaultCode
+        if code == F.SENSOR_STALE:
+            return f"sensor stale: sample age {v * 1e3:.1f} ms > safety.sensor_timeout {c.sensor_timeout * 1e3:.1f} ms"
+        if code == F.SENSOR_RANGE:
+            return f"position reading {v:.6g} m is invalid or outside the rig's sensor range"
+        if code == F.SENSOR_STUCK:
+            return f"position reading unchanged for {v:.3g} s while enabled (safety.stuck_time {c.stuck_time} s)"
+        if code == F.PRESSURE:
+            return f"chamber pressure {v:.6g} Pa > safety.p_max {c.p_max:.6g} Pa"
+        if code == F.DSP_HEARTBEAT:
+            return f"no DSP heartbeat for {v:.3g} s (safety.heartbeat_timeout {c.heartbeat_timeout} s)"
+        if code == F.DSP_FAULT:
+            return f"DSP reports FAULT (code {int(v)})"
+        if code == F.END_POSITION:
+            return (f"measured position {v:.6g} m is outside the software end positions "
+                    f"[{c.x_min:.6g}, {c.x_max:.6g}] m (+- {c.x_margin:.3g} m)")
+        if code == F.FOLLOWING_ERROR:
+            return (f"following error {v * 1e3:.2f} mm beyond safety.following_error "
+                    f"{c.following_error * 1e3:.2f} mm for {c.following_time} s")
+        if code == F.NOT_FINITE:
+            return "non-finite " + ("controller output u" if v == 2.0 else "state estimate")
+        if code == F.OVERRUN_RATE:
+            return f"{int(v)} overruns in {c.overrun_window} s > safety.overrun_max {c.overrun_max}"
+        return "DSP flag " + code.name.lower().removeprefix("dsp_").replace("_", " ")
+
+    # -- queries ----------------------------------------------------------------------
+
+    def blocking(self, codes: frozenset[FaultCode]) -> list[FaultRecord]:
+        """The records of the conditions in ``codes`` that hold now."""
+        return [self.latest[c] for c in sorted(self.active & codes) if c in self.latest]
+
+    def active_records(self) -> list[FaultRecord]:
+        """The latest record of every condition that holds now."""
+        return [self.latest[c] for c in sorted(self.active) if c in self.latest]

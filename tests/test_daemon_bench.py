@@ -1,0 +1,57 @@
+"""The cross-process bench: `pneuservo sim-plant` and `pneuservo run -i udp_multicast` in one
+private network namespace. The daemon is commanded with `pneuservo ctl`, then killed with
+SIGKILL, and the emulated DSP's own watchdog must put its outputs safe."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+import pytest
+
+from conftest import PNEUSERVO, REPO, finish, last_json
+from hal.config import RigConfig
+from test_daemon_run import ctl, rundir, wait_for  # noqa: F401, F811 - rundir is a fixture
+
+RIG = RigConfig()
+
+
+def start(ns, d, *argv: str) -> subprocess.Popen:
+    return ns.popen(PNEUSERVO + list(argv), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow
+def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
+    # the plant under SCHED_FIFO too (below the loop's 80): on a loaded 2-core machine a
+    # SCHED_OTHER plant bunches its frames past the 10 ms sensor time-out
+    dsp = start(netns, rundir, "sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70")
+    # Overrun supervision is the supervisor's tests' business; here a burst of them (a shared CI
+    # machine stalls its vCPUs for ms at a time, SCHED_FIFO or not) must not stop the transport check.
+    run = start(netns, rundir, "run", "-i", "udp_multicast", "-c", netns.group, "--socket",
+                str(rundir / "s.sock"), "--enable", "--set", "safety.overrun_max=1000")
+    try:
+        st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
+        x0 = st["x"]
+        target = x0 - 0.05
+        assert ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--wait", "--wait-timeout", "20")["ok"]
+        st = wait_for(rundir, run, lambda s: s.get("motion_done"))
+        assert st["x"] == pytest.approx(target, abs=0.002)
+        assert st["rig"]["lost"] < 0.01 * st["rig"]["frames"]  # the bus delivered
+        assert st["loop"]["cycles"] > 1000
+        assert ctl(rundir, "trajectory", "sine:amplitude=0.03,frequency=1")["ok"]
+        time.sleep(0.3)  # in motion
+    finally:
+        run.send_signal(signal.SIGKILL)
+    run.communicate(timeout=20)
+    assert run.returncode == -signal.SIGKILL
+    t_kill = time.monotonic()
+    time.sleep(max(0.5, 3 * RIG.watchdog_timeout))
+    dsp.send_signal(signal.SIGTERM)
+    rc, out, err = finish(dsp)
+    assert rc == 0, err[-2000:]
+    summary = last_json(out)
+    # the DSP's watchdog, not the dead PC, made the outputs safe
+    assert summary["watchdog_trips"] == 1
+    assert summary["voltage"] == 0.0 and summary["valve"] == summary["safe_valve"] == RIG.valve.safe
+    assert time.monotonic() - t_kill < 30

@@ -1,0 +1,472 @@
+"""The drive on the real in-process rig (emulated DSP, nonlinear plant), in simulated time.
+
+Each cycle is the loop's: s = rig.read(); out = drive.step(t, s, overruns);
+rig.write(out.u) if out.active else rig.safe(). Faults are provoked through the DSP's
+injections, broken doubles (a NaN controller, a link that drops heartbeats) or by the loop
+misbehaving on purpose (not writing, overrunning).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from hal.drivers import open_link
+from hal.drivers.inproc import InprocLink, open_inproc
+from hal.messages import DspState, Heartbeat, Inject, InjectKind
+from hal.rig import Rig, RigState
+from pneuservo.config.loader import load
+from pneuservo.control.dsc import DSC
+from pneuservo.daemon.commands import Command, make_command
+from pneuservo.daemon.drive import Drive, DriveState
+from pneuservo.daemon.reference import stop_distance
+from pneuservo.daemon.supervisor import FaultCode, FaultLevel
+from pneuservo.errors import CommandError, RigError
+from pneuservo.sim import replace_path
+
+F = FaultCode
+S = DriveState
+
+
+class Bench:
+    """Rig + drive stepped like the loop steps them; ``log`` keeps (t, x, x_ref, u, state)."""
+
+    def __init__(self, cfg=None, link=None, **paths) -> None:
+        cfg = cfg or load()
+        for path, value in paths.items():
+            cfg = replace_path(cfg, path.replace("__", "."), value)
+        self.cfg, self.dt = cfg, cfg.loop.period
+        self.link = link or open_inproc(cfg)
+        self.dsp = self.link.dsp
+        self.rig = Rig(self.link, cfg.rig)
+        self.rig.configure()
+        self.rig.activate()
+        self.drive = Drive(cfg, self.dt, rig=self.rig)
+        self.k = 0
+        self.overruns = 0
+        self.writing = True
+        self.log: list[tuple[float, float, float, float, DriveState]] = []
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    def run(self, n: int, until=None):
+        """n cycles, or until ``until(out)``; returns the last output (None after a RigError)."""
+        out = None
+        for _ in range(n):
+            t = self.t
+            self.k += 1
+            try:
+                s = self.rig.read()
+            except RigError as exc:  # what the loop does with a sensor time-out
+                self.drive.fault(t, F.RIG_ERROR, str(exc))
+                self.rig.safe()
+                out = None
+                continue
+            out = self.drive.step(t, s, self.overruns)
+            if out.active:
+                if self.writing:
+                    self.rig.write(out.u)
+            else:
+                self.rig.safe()
+            self.log.append((t, s.x, out.x_ref, out.u if out.active else 0.0, out.state))
+            if until is not None and until(out):
+                break
+        return out
+
+    def cmd(self, name: str, **args) -> dict:
+        return self.drive.command(self.t, make_command(name, args))
+
+    def inject(self, kind: InjectKind, magnitude: float = 0.0, duration: float = 0.0) -> None:
+        self.link.send(Inject(kind, magnitude, duration))
+
+    def enabled(self, settle: int = 300) -> "Bench":
+        self.run(50)
+        self.cmd("enable")
+        self.run(settle)
+        return self
+
+    def codes(self) -> list[FaultCode]:
+        return [r.code for r in self.drive.faults]
+
+    def close(self) -> None:
+        self.rig.close()
+
+
+@pytest.fixture
+def bench():
+    benches: list[Bench] = []
+
+    def make(*args, **kw) -> Bench:
+        b = Bench(*args, **kw)
+        benches.append(b)
+        return b
+
+    yield make
+    for b in benches:
+        b.close()
+
+
+def max_du(log, start: int, stop: int) -> float:
+    us = [row[3] for row in log[start:stop]]
+    return max(abs(b - a) for a, b in zip(us, us[1:]))
+
+
+# -- states and motion ----------------------------------------------------------------------
+
+def test_init_then_disabled_with_safe_output(bench):
+    b = bench()
+    assert b.drive.state is S.INIT
+    out = b.run(1)
+    assert out.state is S.DISABLED and not out.active and out.u == 0.0
+    b.run(200)
+    assert b.dsp.state == DspState.SAFE and b.drive.faults == []
+    assert out.x_ref == pytest.approx(b.rig.sample.x)  # disabled: the reference follows the piston
+    assert abs(out.x2) < 0.05  # the estimator runs while disabled
+
+
+def test_open_link_registry_gives_the_same_drive(bench):
+    cfg = load()
+    b = bench(cfg, link=open_link(cfg.rig, "pc"))
+    b.enabled()
+    assert b.drive.state is S.ENABLED and b.dsp.state == DspState.ACTIVE
+
+
+def test_enable_is_bumpless(bench):
+    b = bench()
+    b.run(100)
+    x = b.rig.sample.x
+    b.cmd("enable")
+    out = b.run(1)
+    assert out.state is S.ENABLED and out.active
+    assert out.x_ref == x  # the reference starts at the measured position
+    b.run(300)
+    assert max(abs(row[3]) for row in b.log[100:]) < 3e4  # Pa: no kick at enable
+    assert max(abs(row[1] - x) for row in b.log[100:]) < 1e-3  # the piston stays put
+
+
+def test_move_reaches_target_and_reports_motion_done(bench):
+    b = bench().enabled()
+    res = b.cmd("move", position=0.25, tolerance=0.0005, dwell=0.05)
+    assert res["mode"] == "move" and res["target"] == 0.25
+    t_start, duration = b.t, res["duration"]
+    out = b.run(3000, until=lambda o: o.motion_done)
+    assert out.motion_done and out.state is S.ENABLED
+    t_done = b.t - b.dt
+    assert duration + 0.05 <= t_done - t_start < duration + 1.0
+    assert abs(b.rig.sample.x - 0.25) <= 0.0005
+    assert max(abs(row[1] - row[2]) for row in b.log) < 0.01  # following the S-curve closely
+    assert max_du(b.log, 0, len(b.log)) <= 1e8 * b.dt * (1 + 1e-9)  # safety.slew_rate held
+    assert b.drive.faults == []
+
+
+def test_commands_refused_for_the_state_and_the_end_positions(bench):
+    b = bench()
+    b.run(50)
+    with pytest.raises(CommandError, match="^move: drive is disabled, not enabled$"):
+        b.cmd("move", position=0.1)
+    b.cmd("enable")
+    b.run(10)
+    with pytest.raises(CommandError) as exc:
+        b.cmd("move", position=0.4)
+    assert str(exc.value) == "move: position 0.4 m is outside the software end positions [0.005, 0.295] m"
+    with pytest.raises(CommandError, match="outside the software end positions"):
+        b.cmd("trajectory", spec="sine:amplitude=0.2,frequency=1")
+    assert b.drive.gen.mode.value == "hold"  # refusals change nothing
+    b.drive.fault(b.t, F.RIG_ERROR, "test")
+    with pytest.raises(CommandError, match="^enable: drive is fault: reset-fault first$"):
+        b.cmd("enable")
+    with pytest.raises(CommandError, match="^record: not a drive command$"):
+        b.drive.command(b.t, make_command("record", {"action": "stop"}))
+
+
+def test_trajectory_runs_relative_and_a_ramp_brakes_at_the_end_position(bench):
+    b = bench().enabled()
+    x0 = b.drive.gen.ref.x
+    b.cmd("trajectory", spec="sine:amplitude=0.02,frequency=2")
+    b.run(500)
+    xs = [row[1] for row in b.log[-500:]]
+    assert max(xs) - x0 == pytest.approx(0.02, abs=0.003) and x0 - min(xs) == pytest.approx(0.02, abs=0.003)
+    b.cmd("trajectory", spec="ramp:slope=0.2")
+    b.run(1500)
+    ref = b.drive.gen.ref
+    assert 0.294 <= ref.x <= 0.295 and ref.v == 0.0  # braked in time, at the quick-stop rate
+    assert max(row[1] for row in b.log) < 0.295 + 0.001 and abs(b.rig.sample.x - ref.x) < 0.001
+    rec = b.drive.faults[-1]
+    assert rec.code is F.REFERENCE_CLIPPED and rec.level is FaultLevel.WARNING
+    assert b.drive.state is S.ENABLED
+
+
+def test_quick_stop_during_a_move_stops_within_the_deceleration_distance(bench):
+    b = bench(drive__quick_stop_deceleration=3.0, drive__quick_stop_jerk=300.0).enabled()
+    b.cmd("move", position=0.29, vmax=0.4, amax=4.0, jmax=200.0)
+    b.run(3000, until=lambda o: b.drive.gen.ref.v >= 0.4 - 1e-9)  # cruising
+    v, ref_at, x_at = b.drive.gen.ref.v, b.drive.gen.ref.x, b.rig.sample.x
+    b.cmd("quick-stop")
+    t_stop, i = b.t, len(b.log)
+    out = b.run(2000, until=lambda o: o.state is S.DISABLED)
+    assert out.state is S.DISABLED and not out.active
+    t_disabled = b.t - b.dt
+    assert t_disabled - t_stop <= v / 3.0 + 3.0 / 300.0 + 0.002  # the stop's duration, not more
+    d = stop_distance(v, 3.0, 300.0)  # 28.7 mm from 0.4 m/s
+    ref_travel = max(row[2] for row in b.log[i:-1]) - ref_at
+    assert d - 0.001 <= ref_travel <= d + 1e-4
+    b.run(300)
+    travel = max(row[1] for row in b.log[i:]) - x_at
+    assert travel <= d + (ref_at - x_at) + 0.003  # the piston lags the reference a little
+    assert b.rig.sample.x < 0.29 - 0.02  # it stopped well short of the target
+    assert b.dsp.state == DspState.SAFE and b.drive.faults == []
+
+
+# -- every supervisor check, provoked on the rig ------------------------------------------------
+
+class NaNDSC(DSC):
+    """A deliberately broken law: NaN after its 100th update."""
+
+    n = 0
+
+    def update(self, t, dt, x1, x2, x3, ref):
+        self.n += 1
+        return math.nan if self.n > 100 else super().update(t, dt, x1, x2, x3, ref)
+
+
+def test_nan_from_the_controller_gives_safe_output_in_the_same_cycle(bench):
+    b = bench()
+    good = b.drive.controllers["dsc"]
+    b.drive.controllers["dsc"] = NaNDSC(good.coeffs if hasattr(good, "coeffs") else b.cfg.plant_model.resolved(),
+                                        good.gains, good.limits)
+    b.cmd("controller", kind="dsc")
+    b.enabled(settle=0)
+    out = b.run(500, until=lambda o: not o.active)
+    assert b.drive.controllers["dsc"].n == 101  # the first NaN
+    assert out.state is S.FAULT and out.fault == F.NOT_FINITE and out.u == 0.0
+    assert b.drive.faults[-1].level is FaultLevel.DISABLE
+    b.run(60)
+    assert b.dsp.state == DspState.SAFE
+
+
+def test_sensor_silence_then_recovery_through_reset(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.SILENCE, duration=0.1)
+    out = b.run(200, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.SENSOR_STALE and not out.active
+    t_fault = b.t
+    b.run(15)
+    with pytest.raises(CommandError, match="^reset-fault: the cause persists: sensor stale"):
+        b.cmd("reset-fault")
+    b.run(150)
+    assert b.codes()[:2] == [F.SENSOR_STALE, F.RIG_ERROR]  # the drive trips before the rig times out
+    assert b.drive.faults[0].t < b.drive.faults[1].t <= t_fault + 0.011
+    b.cmd("reset-fault")
+    assert b.drive.state is S.DISABLED
+    assert b.rig.state is RigState.INACTIVE  # it went inactive on its own time-out
+    b.cmd("enable")  # and enable re-arms it
+    b.run(200)
+    assert b.drive.state is S.ENABLED and b.dsp.state == DspState.ACTIVE
+
+
+def test_stuck_sensor(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.STUCK)
+    out = b.run(1000, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.SENSOR_STUCK
+    assert b.drive.faults[-1].t - b.log[-1][0] <= 0.001 and b.drive.faults[-1].value >= 0.5
+
+
+def test_out_of_range_reading_latches_on_both_sides_and_resets(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.RANGE, duration=0.02)
+    out = b.run(100, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.SENSOR_RANGE and not out.active
+    b.run(100)
+    assert b.dsp.state == DspState.FAULT  # the DSP latched it too
+    assert F.DSP_SENSOR_FAULT in b.codes()
+    b.cmd("reset-fault")  # the reading is back in range; this also resets the DSP
+    b.run(1)
+    assert b.dsp.state == DspState.SAFE
+    b.run(150)  # until the DSP's next status says so
+    b.cmd("enable")
+    b.run(100)
+    assert b.drive.state is S.ENABLED
+
+
+def test_force_step_past_the_following_error_limit(bench):
+    b = bench(safety__following_error=0.005, safety__following_time=0.05,
+              controller__limits=dataclasses.replace(load().controller.limits, u_min=-1e5, u_max=1e5)).enabled()
+    b.inject(InjectKind.STEP, magnitude=150.0)  # a load toward chamber 1, more than 1 bar can hold
+    out = b.run(1000, until=lambda o: o.state is S.FAULT)
+    rec = b.drive.faults[-1]
+    assert out.fault == F.FOLLOWING_ERROR and rec.level is FaultLevel.DISABLE
+    assert rec.value > 0.005  # x_ref - x: pushed toward chamber 1
+    assert b.drive.gen.ref.x - b.rig.sample.x > 0.005
+
+
+def test_measured_end_position_quick_stops_to_disabled(bench):
+    b = bench(safety__x_max=0.16, safety__following_error=0.1,
+              controller__limits=dataclasses.replace(load().controller.limits, u_min=-1e5, u_max=1e5)).enabled()
+    b.inject(InjectKind.STEP, magnitude=-150.0)  # pulls the rod out
+    out = b.run(1000, until=lambda o: o.state is S.DISABLED)
+    assert out.state is S.DISABLED and out.fault == F.END_POSITION and not out.active
+    rec = b.drive.faults[0]
+    assert rec.code is F.END_POSITION and rec.level is FaultLevel.STOP and rec.value > 0.163
+    assert S.QUICK_STOP in [row[4] for row in b.log]
+
+
+def test_pressure_limit(bench):
+    b = bench(safety__p_max=1.3e5).enabled()
+    b.inject(InjectKind.STEP, magnitude=-40.0)  # held by about 0.5 bar more in chamber 1
+    out = b.run(1000, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.PRESSURE and b.drive.faults[-1].value > 1.3e5
+
+
+class NoHeartbeatLink(InprocLink):
+    """A DSP whose heartbeat task died: sensor frames still come."""
+
+    def poll(self, max_msgs: int = 64):
+        return [m for m in super().poll(max_msgs) if type(m) is not Heartbeat]
+
+
+def test_dsp_heartbeat_timeout(bench):
+    cfg = load()
+    b = bench(cfg, link=NoHeartbeatLink(open_inproc(cfg).dsp))
+    out = b.run(1000, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.DSP_HEARTBEAT
+    assert b.t == pytest.approx(cfg.safety.heartbeat_timeout, abs=0.003)
+
+
+def test_loop_stall_trips_the_dsp_watchdog(bench):
+    b = bench().enabled()
+    b.writing = False  # the loop stops writing but keeps reading
+    out = b.run(200, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.DSP_WATCHDOG
+    assert b.dsp.watchdog_trips == 1
+
+
+def test_overrun_storm_quick_stops(bench):
+    b = bench().enabled()
+    for _ in range(30):
+        b.overruns += 1
+        out = b.run(1)
+    assert F.OVERRUN_RATE in b.codes() and b.drive.faults[-1].level is FaultLevel.STOP
+    out = b.run(100, until=lambda o: o.state is S.DISABLED)
+    assert out.state is S.DISABLED and not out.active
+
+
+def test_dsp_reboot(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.REBOOT)
+    b.run(200)
+    assert b.drive.state is S.FAULT and b.codes()[0] is F.SENSOR_STALE
+    assert F.DSP_REBOOTED in b.codes()
+    b.cmd("reset-fault")
+    b.cmd("enable")
+    b.run(100)
+    assert b.drive.state is S.ENABLED and b.dsp.state == DspState.ACTIVE
+
+
+class RaisingDSC(DSC):
+    def update(self, t, dt, x1, x2, x3, ref):
+        raise ZeroDivisionError("broken law")
+
+
+def test_an_exception_in_the_update_is_an_internal_fault_not_a_crash(bench):
+    b = bench().enabled()
+    ctrl = b.drive.controllers["dsc"]
+    b.drive.controllers["dsc"] = RaisingDSC(b.cfg.plant_model.resolved(), ctrl.gains, ctrl.limits)
+    b.cmd("controller", kind="dsc")
+    out = b.run(1)
+    assert out.state is S.FAULT and not out.active and out.fault == F.INTERNAL
+    assert b.drive.faults[-1].message == "drive update failed: ZeroDivisionError: broken law"
+
+
+def test_disable_gives_safe_output_and_reset_without_a_sample_waits_in_init(bench):
+    b = bench().enabled()
+    b.cmd("move", position=0.2)
+    b.run(50)
+    res = b.cmd("disable")
+    assert res["state"] == "disabled"
+    out = b.run(60)
+    assert not out.active and b.dsp.state == DspState.SAFE
+    with pytest.raises(CommandError, match="^move: drive is disabled"):
+        b.cmd("move", position=0.1)
+    fresh = bench()
+    fresh.drive.fault(0.0, F.RIG_ERROR, "link down before the first frame")
+    assert fresh.drive.state is S.FAULT
+    assert fresh.cmd("reset-fault")["state"] == "init"
+    assert fresh.run(1).state is S.DISABLED
+
+
+# -- gains, controller switch, reload, history --------------------------------------------------
+
+def test_gains_refused_with_the_reason_and_accepted_bumplessly(bench):
+    b = bench().enabled(settle=500)
+    before = b.drive.cfg.controller.mdsc
+    # raw Commands: the drive validates on its own, over its current gains
+    with pytest.raises(CommandError, match=r"^gains: mdsc\.k1: must be > 0"):
+        b.drive.command(b.t, Command("gains", {"kind": "mdsc", "values": {"k1": -5.0}}))
+    with pytest.raises(CommandError, match=r"^gains: controller\.mdsc\.tau2: filter time constant .* below two"):
+        b.drive.command(b.t, Command("gains", {"kind": "mdsc", "values": {"tau2": 0.0015}}))
+    with pytest.raises(CommandError, match=r"^gains: mdsc\.k9: unknown key \(known: k1, k2"):
+        b.drive.command(b.t, Command("gains", {"kind": "mdsc", "values": {"k9": 1.0}}))
+    assert b.drive.controller.gains == before
+    i = len(b.log)
+    b.run(200)
+    quiet = max_du(b.log, i, i + 200)
+    res = b.cmd("gains", kind="mdsc", values={"k1": 130.0, "k3": 80.0})
+    assert res["gains"]["k1"] == 130.0 and b.drive.controller.gains.k1 == 130.0
+    b.run(200)
+    assert max_du(b.log, i + 199, i + 203) <= 2 * quiet + 2e3  # Pa: no step at the change
+    assert b.drive.state is S.ENABLED
+
+
+@pytest.mark.parametrize("kind", ["pid", "dsc", "ffopid"])
+def test_controller_switch_is_bumpless(bench, kind):
+    b = bench().enabled(settle=500)
+    b.cmd("move", position=0.2)
+    b.run(150)  # mid-move
+    i = len(b.log)
+    b.run(50)
+    quiet = max_du(b.log, i, i + 50)
+    b.cmd("controller", kind=kind)
+    b.run(50)
+    assert b.drive.kind == kind
+    assert max_du(b.log, i + 49, i + 53) <= 3 * quiet + 5e3
+    b.run(1500)
+    assert abs(b.rig.sample.x - 0.2) <= 0.004 and b.drive.faults == []
+
+
+def test_apply_config_reloads_gains_and_limits_but_not_the_kind(bench):
+    b = bench().enabled()
+    cfg = replace_path(b.cfg, "controller.mdsc.k1", 120.0)
+    cfg = replace_path(cfg, "controller.kind", "pid")
+    cfg = replace_path(cfg, "safety.x_max", 0.2)
+    b.drive.apply_config(cfg)
+    assert b.drive.kind == "mdsc" and b.drive.controller.gains.k1 == 120.0
+    with pytest.raises(CommandError, match=r"outside the software end positions \[0.005, 0.2\] m"):
+        b.cmd("move", position=0.25)
+    b.run(100)
+    assert b.drive.state is S.ENABLED and b.drive.faults == []
+
+
+def test_fault_history_and_the_faults_command(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.SILENCE, duration=0.05)
+    b.run(200)
+    b.cmd("reset-fault")
+    b.cmd("enable")
+    b.run(10)
+    b.cmd("move", position=0.2)
+    b.overruns += 100
+    b.run(300)
+    res = b.cmd("faults")
+    names = [f["name"] for f in res["faults"]]
+    assert names == ["sensor_stale", "rig_error", "overrun_rate"]
+    ts = [f["t"] for f in res["faults"]]
+    assert ts == sorted(ts) and all(f["message"] for f in res["faults"])
+    assert {f["level"] for f in res["faults"]} == {"disable", "stop"}
+    assert b.drive.fault_count == 3
+    st = b.cmd("status")
+    assert st["state"] == "disabled" and st["controller"] == "mdsc"
