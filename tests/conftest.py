@@ -10,8 +10,14 @@ from pathlib import Path
 from typing import Iterator
 
 import pytest
+from hypothesis import settings
 
 from hal.bench.netns import NetNs
+
+# Property tests check behaviour, not speed: on a shared 2-core machine an example can take
+# longer than hypothesis's 200 ms default deadline without anything being wrong.
+settings.register_profile("pneuservo", deadline=None)
+settings.load_profile("pneuservo")
 
 REPO = Path(__file__).resolve().parent.parent
 PNEUSERVO = [sys.executable, "-m", "pneuservo.cli.main"]  # what the `pneuservo` script runs
