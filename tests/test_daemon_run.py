@@ -100,6 +100,7 @@ def test_run_for_2_s_enabled_exits_0_with_the_rig_safe(rundir):
     assert summary["faults"] == []
     rec = load(rundir / "run.npy")
     check_safe_end(summary, rec)
+    assert rec["seq"][0] == 0 and rec["t"][0] < 0.002  # --record keeps the run from its first cycle
     moving = rec[rec["state"] == ENABLED]
     assert len(moving) > 1500
     assert np.ptp(moving["x"]) > 0.04  # the 30 mm sine moved the piston, both ways

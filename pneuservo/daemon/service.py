@@ -188,13 +188,22 @@ class Service(SocketServer):
         directory = Path(tcfg.directory)
         if path is None:
             target = directory / time.strftime("run-%Y%m%d-%H%M%S.npy")
-        else:  # a client's relative path stays under the telemetry directory
-            target = directory / path if from_client else Path(path)
+        elif from_client:
+            # Anyone in the socket's group may record, so a client's path stays inside the
+            # telemetry directory: the service never writes where a client points it.
+            target = directory / path
+            inside = directory.resolve()
+            if Path(path).is_absolute() or inside not in (target.resolve(), *target.resolve().parents):
+                return False, f"record: {path}: must be a relative path inside telemetry.directory ({directory})"
+        else:
+            target = Path(path)  # the operator's own --record on the command line
         try:
             ring = self.end.telemetry
             if ring is None:
                 return False, "record: this daemon has no telemetry ring"
-            self.writer = telemetry.Writer(target, ring, rotate_bytes=tcfg.rotate_bytes,
+            # From start-up (--record), keep every cycle still in the ring, not just those from now.
+            cursor = None if from_client else ring.oldest()
+            self.writer = telemetry.Writer(target, ring, cursor=cursor, rotate_bytes=tcfg.rotate_bytes,
                                            rotate_seconds=tcfg.rotate_seconds,
                                            flush_interval=tcfg.flush_interval, fsync=tcfg.fsync)
         except (OSError, telemetry.TelemetryError) as exc:
