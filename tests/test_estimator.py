@@ -12,13 +12,13 @@ import math
 
 import numpy as np
 import pytest
+
+from pneuservo import sim
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pneuservo.config.schema import Config
 from pneuservo.config.typed import BuildError, build
-from pneuservo.control.base import OutputLimits, Reference
-from pneuservo.control.dsc import DSC, DSCGains
 from pneuservo.estimator import (
     ESTIMATORS, EstimatorParams, KalmanEstimator, KalmanParams, LevantEstimator, LevantParams,
     PressureEstimator, PressureParams, discretise, estimator_kind, make_estimator,
@@ -223,39 +223,25 @@ def test_on_nonlinear_plant_the_pressure_kind_wins():
 
 # --- in the DSC loop ----------------------------------------------------------------------
 
-def dsc_step(plant, est, T: float = 1.0) -> tuple[float, float, float]:
-    """A 50 mm step under DSC fed by ``est`` (None: the true state). Returns the RMS and final
-    tracking errors [mm] and the RMS change of u per cycle [kPa] (the noise the loop passes)."""
-    plant.reset()
-    x0 = plant.x_start
-    ctrl = DSC(COEFFS, DSCGains(), OutputLimits())
-    ref = Reference(x=0.05)
-    u, e, us = 0.0, [], []
-    for k in range(int(round(T / DT)) + 1):
-        m = plant.measure()
-        y = m.x - x0
-        xt, v, a = plant.states
-        if est is None:
-            x1, x2, x3 = y, v, a
-        else:
-            if k == 0:
-                est.reset(y, 0.0)
-            x1, x2, x3 = est.update(DT, y, u, m.p1, m.p2)
-        if k == 0:
-            ctrl.reset(x1, x2, x3, ref, 0.0)
-        u = ctrl.update(k * DT, DT, x1, x2, x3, ref)
-        e.append(ref.x - (xt - x0))
-        us.append(u)
-        plant.step(u)
-    err = np.abs(np.array(e)) * 1e3
-    return float(np.sqrt(np.mean(err**2))), float(err[-200:].mean()), float(rms(np.diff(us)) / 1e3)
+def dsc_step(plant: str, kind: str | None, levant_L: float | None = None) -> tuple[float, float, float]:
+    """A 50 mm step under DSC through pneuservo.sim, fed by the estimator ``kind`` (None: the true
+    state). Returns the RMS and final tracking errors [mm] and the RMS change of u per cycle [kPa]
+    (the noise the loop passes)."""
+    overrides = [] if kind is None else [("estimator.kind", kind)]
+    if levant_L is not None:
+        overrides.append(("estimator.levant", LevantParams(L=levant_L)))
+    scenario = sim.Scenario("dsc", plant, "ideal" if kind is None else "estimated", "step:height=0.05,time=0",
+                            duration=1.0, seed=1, overrides=tuple(overrides))
+    d = sim.run(Config(), scenario).data
+    err = np.abs(d["x_ref"] - d["x_true"]) * 1e3
+    return float(np.sqrt(np.mean(err**2))), float(err[-200:].mean()), float(rms(np.diff(d["u"])) / 1e3)
 
 
 def test_dsc_with_estimated_state_tracks_like_true_state_on_linear_plant():
-    true = dsc_step(LinearPlant(COEFFS, DT, SENSOR, seed=1), None)
-    kalman = dsc_step(LinearPlant(COEFFS, DT, SENSOR, seed=1), KalmanEstimator(COEFFS, DT, sensor=SENSOR))
-    levant = dsc_step(LinearPlant(COEFFS, DT, SENSOR, seed=1), LevantEstimator())
-    slow = dsc_step(LinearPlant(COEFFS, DT, SENSOR, seed=1), LevantEstimator(LevantParams(L=3e3)))
+    true = dsc_step("linear", None)
+    kalman = dsc_step("linear", "kalman")
+    levant = dsc_step("linear", "levant")
+    slow = dsc_step("linear", "levant", levant_L=3e3)
     # measured (rms mm, final mm, du kPa): true 7.05 0.001 8.66; kalman 7.05 0.002 8.35;
     # levant (L 3e4) 7.05 0.06 22.7; levant at L 3e3 loses the step (final 18.8 mm)
     assert kalman[0] == pytest.approx(true[0], rel=0.01) and kalman[1] < 0.02
@@ -265,9 +251,8 @@ def test_dsc_with_estimated_state_tracks_like_true_state_on_linear_plant():
 
 
 def test_dsc_with_pressure_kind_on_nonlinear_plant():
-    plant = lambda: NonlinearPlant(NonlinearParams(), DT, SENSOR, seed=1)  # noqa: E731
-    true = dsc_step(plant(), None)
-    est = dsc_step(plant(), make_estimator(Config()))
+    true = dsc_step("nonlinear", None)
+    est = dsc_step("nonlinear", "auto")  # the pressure kind on this plant
     # measured: true 8.98 mm, 0.59 mm, 8.64 kPa; pressure 8.97, 0.37, 8.72 (kalman 8.98, 0.36, 10.5)
     assert est[0] == pytest.approx(true[0], rel=0.02) and est[1] < 1.0
     assert est[2] < 1.1 * true[2]

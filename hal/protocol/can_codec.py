@@ -46,7 +46,7 @@ from hal.messages import (
     Status,
     Valve,
 )
-from hal.protocol.e2e import OUT_OF_ORDER, REPEATED, CounterCheck, crc8_e2e
+from hal.protocol.e2e import REPEATED, CounterCheck, crc8_e2e
 
 DBC_BASE_ID = 0x100
 FRAME_LENGTH = 8
