@@ -72,7 +72,7 @@ def register(kind: str):
     return deco
 
 
-def _fill(ref: Reference, x: float, v: float = 0.0, a: float = 0.0, j: float = 0.0) -> Reference:
+def fill(ref: Reference, x: float, v: float = 0.0, a: float = 0.0, j: float = 0.0) -> Reference:
     ref.x, ref.v, ref.a, ref.j = x, v, a, j
     return ref
 
@@ -84,7 +84,7 @@ class Step(Trajectory):
     time: float = spec(0.0, ge=0, unit="s")
 
     def sample_into(self, t: float, ref: Reference) -> Reference:
-        return _fill(ref, self.height if t >= self.time else 0.0)
+        return fill(ref, self.height if t >= self.time else 0.0)
 
 
 @register("ramp")
@@ -95,8 +95,8 @@ class Ramp(Trajectory):
 
     def sample_into(self, t: float, ref: Reference) -> Reference:
         if t < self.time:
-            return _fill(ref, 0.0)
-        return _fill(ref, self.slope * (t - self.time), self.slope)
+            return fill(ref, 0.0)
+        return fill(ref, self.slope * (t - self.time), self.slope)
 
 
 @register("sine")
@@ -110,7 +110,7 @@ class Sine(Trajectory):
         w = TWO_PI * self.frequency
         s, c = math.sin(w * t), math.cos(w * t)
         A = self.amplitude
-        return _fill(ref, self.offset + A * s, A * w * c, -A * w * w * s, -A * w * w * w * c)
+        return fill(ref, self.offset + A * s, A * w * c, -A * w * w * s, -A * w * w * w * c)
 
 
 @register("chirp")
@@ -125,14 +125,14 @@ class Chirp(Trajectory):
 
     def sample_into(self, t: float, ref: Reference) -> Reference:
         if t < 0.0 or t > self.duration:
-            return _fill(ref, 0.0)
+            return fill(ref, 0.0)
         k = (self.f1 - self.f0) / self.duration
         phi = TWO_PI * (self.f0 * t + 0.5 * k * t * t)
         w = TWO_PI * (self.f0 + k * t)  # phi'
         w1 = TWO_PI * k  # phi'' (phi''' = 0)
         s, c = math.sin(phi), math.cos(phi)
         A = self.amplitude
-        return _fill(ref, A * s, A * w * c, A * (w1 * c - w * w * s),
+        return fill(ref, A * s, A * w * c, A * (w1 * c - w * w * s),
                      -A * (w * w * w * c + 3.0 * w * w1 * s))
 
 
@@ -194,13 +194,13 @@ class Move(Trajectory):
 
     def sample_into(self, t: float, ref: Reference) -> Reference:
         if t <= 0.0:
-            return _fill(ref, 0.0)
+            return fill(ref, 0.0)
         if t >= self.duration:
-            return _fill(ref, self.distance)
+            return fill(ref, self.distance)
         i = bisect.bisect_right(self._t, t) - 1
         s = t - self._t[i]
         j, a, v = self._jerk[i], self._a[i], self._v[i]
-        return _fill(ref, self._x[i] + s * (v + s * (a / 2.0 + s * j / 6.0)),
+        return fill(ref, self._x[i] + s * (v + s * (a / 2.0 + s * j / 6.0)),
                      v + s * (a + s * j / 2.0), a + s * j, j)
 
 
@@ -281,13 +281,13 @@ class Profile(Trajectory):
     def sample_into(self, t: float, ref: Reference) -> Reference:
         ts = self._t
         if t <= ts[0]:
-            return _fill(ref, 0.0)
+            return fill(ref, 0.0)
         if t >= ts[-1]:
-            return _fill(ref, self._end)
+            return fill(ref, self._end)
         i = bisect.bisect_right(ts, t) - 1
         s = t - ts[i]
         c0, c1, c2, c3 = self._c[i]
-        return _fill(ref, c0 + s * (c1 + s * (c2 + s * c3)), c1 + s * (2 * c2 + 3 * s * c3),
+        return fill(ref, c0 + s * (c1 + s * (c2 + s * c3)), c1 + s * (2 * c2 + 3 * s * c3),
                      2 * c2 + 6 * s * c3, 6 * c3)
 
 
@@ -301,7 +301,7 @@ class Impulse(Trajectory):
     width: float = spec(0.01, gt=0, unit="s")
 
     def sample_into(self, t: float, ref: Reference) -> Reference:
-        return _fill(ref, self.magnitude if self.time <= t < self.time + self.width else 0.0)
+        return fill(ref, self.magnitude if self.time <= t < self.time + self.width else 0.0)
 
 
 @register("const")
@@ -310,7 +310,7 @@ class Const(Trajectory):
     value: float = spec(0.0)
 
     def sample_into(self, t: float, ref: Reference) -> Reference:
-        return _fill(ref, self.value)
+        return fill(ref, self.value)
 
 
 def parse(text: str) -> Trajectory:

@@ -208,7 +208,9 @@ def _value_strategy(f: dataclasses.Field) -> st.SearchStrategy[float]:
     return st.floats(lo, lo + 1e3, allow_nan=False)
 
 
-NUMERIC_KINDS = [k for k in KINDS if k != "profile"]
+# The kinds of this module (others, such as commissioning's multisine, register themselves too
+# and have constraints between their keys that this generator does not know).
+NUMERIC_KINDS = [k for k, cls in KINDS.items() if cls.__module__ == "pneuservo.trajectory" and k != "profile"]
 
 
 @st.composite
