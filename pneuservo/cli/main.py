@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "ctl": "ctl",
     "run": "run",
     "plot": "plot",
+    "view": "view",
 }
 
 

@@ -104,6 +104,7 @@ class Ring:
         if capacity < 2:
             raise ValueError(f"ring capacity must be at least 2, got {capacity}")
         shm = shared_memory.SharedMemory(name=name, create=True, size=_DATA_AT + capacity * RECORD.itemsize)
+        os.chmod(Path("/dev/shm") / shm.name.lstrip("/"), 0o640)  # the group reads it (pneuservo view), as the socket
         _HEADER.pack_into(shm.buf, 0, _MAGIC, capacity, RECORD.itemsize, _LAYOUT, 0)
         _HEAD.pack_into(shm.buf, _HEAD_AT, 0)
         return cls(shm, shm.buf, shm.name.lstrip("/"), capacity, writer=True)
