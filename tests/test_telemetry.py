@@ -150,7 +150,7 @@ def test_directory_load_orders_recordings_and_segments(tmp_path):
 
 
 def test_pandas_reads_a_recording_and_header_length_is_fixed(tmp_path):
-    pd = pytest.importorskip("pandas")
+    import pandas as pd
     w = tel.Writer(tmp_path / "run.npz", fsync=False)  # the suffix becomes .npy
     assert w.path.name == "run.npy"
     w.append(records(0, 10))
