@@ -11,7 +11,7 @@ import yaml
 
 from pneuservo import config, metrics, paper, sim
 from pneuservo.cli.main import main as cli
-from pneuservo.commission import tune
+from pneuservo.commission import acceptance, tune
 from pneuservo.config.schema import ControllerConfig
 from pneuservo.config.typed import build
 
@@ -142,7 +142,7 @@ def test_acceptance_rows_are_the_scalar_runs(cfg):
     fig = paper.Figure("t", "a short 1.6 Hz sine", (paper.Case("sine", "sine:amplitude=0.1,frequency=1.6",
                                                               duration=0.3),), controllers=("pid", "dsc"))
     tuned = tune.with_gains(cfg, "dsc", dataclasses.replace(cfg.controller.dsc, k1=150.0))
-    acc = tune.acceptance(cfg, tuned, seeds=(0,), figures=(fig,))
+    acc = acceptance.acceptance(cfg, tuned, seeds=(0,), figures=(fig,))
     assert len(acc["rows"]) == len(paper.jobs((fig,))) == 2 * 2 * 2
     assert acc["claims"] == {"default": [], "tuned": []}  # this figure alone does not make the claims
     for _, _, kind, _, _, a, b in acc["rows"]:
@@ -158,7 +158,7 @@ def test_acceptance_rows_are_the_scalar_runs(cfg):
 def test_summarise_counts_wins_and_losses():
     rows = [("f", "c", "dsc", "linear", "ideal", 2.0, 1.0), ("f", "d", "dsc", "linear", "ideal", 1.0, 2.0),
             ("f", "e", "dsc", "linear", "ideal", 1.0, float("nan"))]
-    (kind, n, wins, gm), = tune.summarise(rows)
+    (kind, n, wins, gm), = acceptance.summarise(rows)
     assert (kind, n, wins) == ("dsc", 3, 1) and gm == pytest.approx(1.0)
 
 

@@ -20,7 +20,7 @@ import yaml
 
 from pneuservo import config as config_mod
 from pneuservo.cli.main import add_config_arguments
-from pneuservo.commission import tune
+from pneuservo.commission import acceptance, tune
 from pneuservo.config.loader import load_section, read_yaml
 from pneuservo.config.schema import ControllerConfig, PlantModel
 from pneuservo.errors import CommandError
@@ -107,7 +107,7 @@ def main(args: argparse.Namespace) -> int:
         lines = report(results)
         if args.acceptance:
             tuned_cfg = dataclasses.replace(cfg, controller=load_section(ControllerConfig, section, "tuned", "controller"))
-            acc = tune.acceptance(cfg, tuned_cfg, pool)
+            acc = acceptance.acceptance(cfg, tuned_cfg, pool)
             lines += acceptance_lines(acc)
     header = f"# pneuservo tune: {', '.join(kinds)}; kind {best}. Not the live config: merge it by hand.\n"
     out.write_text(header + yaml.safe_dump({"controller": section}, sort_keys=False))
@@ -148,7 +148,7 @@ def acceptance_lines(acc: dict) -> list[str]:
     total = len(acc["claims"].get("default", []))
     lines.append("| law | runs | tuned better | geometric mean tuned/default | claims holding default/tuned |")
     lines.append("|---|---|---|---|---|")
-    for kind, n, wins, gm in tune.summarise(acc["rows"]):
+    for kind, n, wins, gm in acceptance.summarise(acc["rows"]):
         lines.append(f"| {kind} | {n} | {wins} | {gm:.3f} | {held['default']}/{total} -> {held['tuned']}/{total} |")
     for name in ("default", "tuned"):
         cs = acc["claims"].get(name, [])
