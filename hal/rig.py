@@ -40,6 +40,9 @@ from hal.messages import Valve as ValvePosition
 from pneuservo.errors import CommandError, RigError
 
 
+_REBOOTED = int(Status.REBOOTED)
+
+
 class RigState(enum.Enum):
     UNCONFIGURED = "unconfigured"
     INACTIVE = "inactive"
@@ -171,7 +174,7 @@ class Rig:
     def _count_gap(self, msg: SensorFrame) -> None:
         last = self._last_seq
         seq = self._last_seq = msg.seq
-        rebooted = bool(msg.status & Status.REBOOTED)
+        rebooted = bool(int(msg.status) & _REBOOTED)  # int: IntFlag's & is ~0.5 us of Python per frame
         was_rebooted, self._last_rebooted = self._last_rebooted, rebooted
         self.stats["frames"] += 1
         if last < 0:

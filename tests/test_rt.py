@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import struct
 import subprocess
 import sys
 
@@ -45,7 +46,8 @@ def test_each_measure_is_reported():
     cpu = min(os.sched_getaffinity(0))
     rep = run_child([cpu])
     m = by_name(rep)
-    assert set(m) == {"affinity", "mlockall", "timer_slack", "switch_interval", "sched_fifo", "gc"}
+    assert set(m) == {"affinity", "mlockall", "timer_slack", "switch_interval", "cpu_dma_latency", "sched_fifo",
+                      "gc"}
     assert all(isinstance(v["detail"], str) and v["detail"] for v in m.values())
     assert m["switch_interval"]["applied"] and rep["switch"] == pytest.approx(2e-4)
     assert m["timer_slack"]["applied"] and m["timer_slack"]["detail"] == "1000 ns"
@@ -54,6 +56,7 @@ def test_each_measure_is_reported():
     if os.geteuid() == 0:  # root here: the privileged ones work too
         assert m["sched_fifo"]["applied"] and rep["sched"] == os.SCHED_FIFO
         assert m["mlockall"]["applied"]
+        assert m["cpu_dma_latency"]["applied"] == os.path.exists("/dev/cpu_dma_latency")
 
 
 def test_refusals_are_reported_not_raised():
@@ -101,3 +104,15 @@ def test_watchdog_interval(monkeypatch):
     assert notify.watchdog_interval() == 1.0
     monkeypatch.setenv("WATCHDOG_PID", str(os.getpid() + 1))
     assert notify.watchdog_interval() is None  # meant for another process
+
+
+def test_dma_latency_request_is_written_and_a_missing_device_is_reported(tmp_path):
+    from pneuservo.daemon import rt
+
+    target = tmp_path / "cpu_dma_latency"
+    target.write_bytes(b"")
+    assert rt.hold_dma_latency(0, str(target)).applied
+    assert target.read_bytes() == struct.pack("i", 0)  # the 32-bit request the kernel reads
+    missing = rt.hold_dma_latency(0, str(tmp_path / "nope"))
+    assert not missing.applied and "No such file" in missing.detail
+    assert not rt.hold_dma_latency(-1).applied

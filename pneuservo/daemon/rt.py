@@ -29,6 +29,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 import sys
 from dataclasses import dataclass
 from typing import Literal
@@ -52,6 +53,8 @@ class RealtimeConfig:
     timer_slack: float = spec(1e-6, ge=0, le=0.05, unit="s", doc="prctl PR_SET_TIMERSLACK; 0 = leave")
     switch_interval: float = spec(2e-4, gt=0, le=0.1, unit="s", doc="sys.setswitchinterval")
     spin: float = spec(2e-4, ge=0, le=0.01, unit="s", doc="busy-wait this long before each deadline")
+    cpu_dma_latency: int = spec(0, ge=-1, le=10_000_000, unit="us",
+                                doc="hold /dev/cpu_dma_latency at this while running (-1: leave)")
     gc: Literal["freeze", "disable", "default"] = "freeze"
     gc_interval: float = spec(1.0, gt=0, unit="s", doc="controlled gc.collect(1) at most this often")
     gc_budget: float = spec(3e-4, ge=0, unit="s", doc="... and only with this much time left in the cycle")
@@ -136,6 +139,35 @@ def set_timer_slack(slack: float) -> Measure:
     return Measure("timer_slack", True, f"{got} ns")
 
 
+_dma_fd: int | None = None  # held open for the life of the process: closing it lifts the request
+
+
+def hold_dma_latency(us: int, path: str = "/dev/cpu_dma_latency") -> Measure:
+    """A PM QoS request that keeps the CPUs out of idle states slower to leave than ``us``.
+
+    A sleeping loop wakes through the CPU's idle exit; on this kind of guest (the haltpoll
+    cpuidle driver) and on many rig PCs that exit is the tail of the wake latency. cyclictest
+    makes the same request by default, so without it the two are not compared alike. The
+    kernel keeps the request while the file stays open and drops it when the process exits.
+    """
+    global _dma_fd
+    if us < 0:
+        return Measure("cpu_dma_latency", False, "realtime.cpu_dma_latency is -1: left as is")
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as exc:
+        return Measure("cpu_dma_latency", False, f"{path}: {_oserror(exc)} (needs root or a udev rule, see systemd/)")
+    try:
+        os.write(fd, struct.pack("i", us))
+    except OSError as exc:
+        os.close(fd)
+        return Measure("cpu_dma_latency", False, f"{path}: {_oserror(exc)}")
+    if _dma_fd is not None:
+        os.close(_dma_fd)
+    _dma_fd = fd
+    return Measure("cpu_dma_latency", True, f"{us} us while the loop runs")
+
+
 def set_switch_interval(interval: float) -> Measure:
     """Bounds how long another thread (a library's, multiprocessing's feeder) can hold the GIL
     while the loop waits for it."""
@@ -173,7 +205,8 @@ def apply(cfg: RealtimeConfig) -> list[Measure]:
         return [Measure("realtime", False, "disabled (--no-realtime or realtime.enabled: false)")]
     measures = []
     for fn, arg in ((set_affinity, cfg.cpus), (lock_memory, None), (set_timer_slack, cfg.timer_slack),
-                    (set_switch_interval, cfg.switch_interval), (set_fifo, cfg.priority)):
+                    (set_switch_interval, cfg.switch_interval), (hold_dma_latency, cfg.cpu_dma_latency),
+                    (set_fifo, cfg.priority)):
         try:
             measures.append(fn() if arg is None else fn(arg))
         except Exception as exc:  # noqa: BLE001 - a measure must never stop the daemon

@@ -126,9 +126,12 @@ _FIXED_LEVELS = {
 }
 
 _OVERRUN_BUCKETS = 10
-_DSP_FLAGS = ((Status.WATCHDOG, FaultCode.DSP_WATCHDOG), (Status.OVERPRESSURE, FaultCode.DSP_OVERPRESSURE),
-              (Status.END_STOP, FaultCode.DSP_END_STOP), (Status.REBOOTED, FaultCode.DSP_REBOOTED),
-              (Status.CMD_REJECTED, FaultCode.DSP_CMD_REJECTED))
+# Plain ints: IntFlag's & runs Python-level enum code (~0.5 us each, six per cycle).
+_DSP_FLAGS = tuple((int(flag), code) for flag, code in (
+    (Status.WATCHDOG, FaultCode.DSP_WATCHDOG), (Status.OVERPRESSURE, FaultCode.DSP_OVERPRESSURE),
+    (Status.END_STOP, FaultCode.DSP_END_STOP), (Status.REBOOTED, FaultCode.DSP_REBOOTED),
+    (Status.CMD_REJECTED, FaultCode.DSP_CMD_REJECTED)))
+_REBOOTED, _SENSOR_FAULT = int(Status.REBOOTED), int(Status.SENSOR_FAULT)
 
 
 def _finite(v: float) -> bool:
@@ -215,15 +218,15 @@ class Supervisor:
         worst = self._cond(worst, FaultCode.SENSOR_RANGE, bad, t, x)
         p = sample.p1 if sample.p1 > sample.p2 else sample.p2
         worst = self._cond(worst, FaultCode.PRESSURE, p > c.p_max, t, p)
-        status = sample.status
+        status = int(sample.status)
         if not self._started:
             # the first frames after power-up carry REBOOTED: that boot is not a fault
             self._started = True
-            if status & Status.REBOOTED:
+            if status & _REBOOTED:
                 self.active.add(FaultCode.DSP_REBOOTED)
         for flag, code in _DSP_FLAGS:
             worst = self._cond(worst, code, bool(status & flag), t, 0.0)
-        dsp_sensor = bool(status & Status.SENSOR_FAULT) and not bad
+        dsp_sensor = bool(status & _SENSOR_FAULT) and not bad
         worst = self._cond(worst, FaultCode.DSP_SENSOR_FAULT, dsp_sensor, t, 0.0)
         worst = self._cond(worst, FaultCode.DSP_FAULT, dsp_fault != 0, t, float(dsp_fault))
         hb = heartbeat_age > c.heartbeat_timeout
