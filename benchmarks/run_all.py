@@ -317,7 +317,8 @@ def notes(rep: dict) -> list[str]:
     if lat and "sim_dma" in lat["idle"] and "sim_dma" in lat["loaded"]:
         i, ld = lat["idle"], lat["loaded"]
         out.append("cyclictest holds /dev/cpu_dma_latency at 0 while it runs (this guest's cpuidle: "
-                   f"{lat.get('cpuidle', 'unknown')}); the daemon does not. The in-process loop with it held "
+                   f"{lat.get('cpuidle', 'unknown')}); the daemon makes the same request itself "
+                   "(realtime.cpu_dma_latency, default 0). With a second request held from outside as a check "
                    f"(median of the repeats, idle -> loaded): p99 {i['sim_dma']['p99']:.0f} / {ld['sim_dma']['p99']:.0f} "
                    f"us (as deployed {i['sim']['p99']:.0f} / {ld['sim']['p99']:.0f}), p99.9 {i['sim_dma']['p99.9']:.0f} / "
                    f"{ld['sim_dma']['p99.9']:.0f} us (as deployed {i['sim']['p99.9']:.0f} / {ld['sim']['p99.9']:.0f}), "
