@@ -9,7 +9,6 @@ a chunk of bytes for a serial stream.
 
 from __future__ import annotations
 
-import warnings
 from abc import ABC, abstractmethod
 from collections import deque
 from typing import TYPE_CHECKING, Any, Protocol
@@ -26,6 +25,7 @@ from hal.messages import (
 )
 from hal.protocol.can_codec import Role
 from pneuservo.errors import RigError
+from hal.resource import Closeable
 
 if TYPE_CHECKING:
     from hal.config import RigConfig
@@ -47,7 +47,7 @@ class WireCodec(Protocol):
     def receive(self, unit: Any) -> list[Message]: ...
 
 
-class Link(ABC):
+class Link(Closeable, ABC):
     """A bidirectional, non-blocking message link of one role ('pc' or 'dsp').
 
     ``poll`` never waits: it returns what has arrived (possibly []); for a blocking wait, use
@@ -122,31 +122,12 @@ class Link(ABC):
         """Link counters (tx, rx, tx_errors) merged with the codec's (reasons for dropped frames)."""
         return {**self.codec.stats, **self._link_stats}
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def close(self) -> None:
         """Release the bus or port; safe to call twice."""
         if self._closed:
             return
         self._closed = True
         self._close()
-
-    def __enter__(self) -> "Link":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        if getattr(self, "_closed", True):
-            return
-        warnings.warn(f"{type(self).__name__} was not closed", ResourceWarning, stacklevel=2)
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown: nothing sensible left to do
-            pass
 
     # -- what a driver implements --------------------------------------------------------
 

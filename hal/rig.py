@@ -27,7 +27,6 @@ from __future__ import annotations
 import enum
 import math
 import time
-import warnings
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -38,6 +37,7 @@ from hal.link import Link
 from hal.messages import CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, SensorFrame, Status
 from hal.messages import Valve as ValvePosition
 from pneuservo.errors import CommandError, RigError
+from hal.resource import Closeable
 
 
 _REBOOTED = int(Status.REBOOTED)
@@ -66,7 +66,7 @@ class Sample:
     valid: bool = False  # x, p1, p2 inside their configured ranges
 
 
-class Rig:
+class Rig(Closeable):
     """The rig over a PC-side link; see the module docstring for the cycle and the lifecycle."""
 
     def __init__(self, link: Link, cfg: RigConfig, clock: Callable[[], float] | None = None) -> None:
@@ -232,10 +232,6 @@ class Rig:
         if self._closed:
             raise RigError("the rig is closed")
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def close(self) -> None:
         """Outputs safe, then release the link; safe to call twice."""
         if self._closed:
@@ -248,18 +244,3 @@ class Rig:
             self._closed = True
             self.state = RigState.UNCONFIGURED
             self.link.close()
-
-    def __enter__(self) -> "Rig":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def __del__(self) -> None:
-        if getattr(self, "_closed", True):
-            return
-        warnings.warn("Rig was not closed", ResourceWarning, stacklevel=2)
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
-            pass

@@ -15,6 +15,7 @@ import pytest
 
 from hal.drivers import open_link
 from hal.drivers.inproc import InprocLink, open_inproc
+from hal.sim.dsp import EmulatedDSP
 from hal.messages import DspState, Heartbeat, Inject, InjectKind
 from hal.rig import Rig, RigState
 from pneuservo.config.loader import load
@@ -331,7 +332,7 @@ class NoHeartbeatLink(InprocLink):
 
 def test_dsp_heartbeat_timeout(bench):
     cfg = load()
-    b = bench(cfg, link=NoHeartbeatLink(open_inproc(cfg).dsp))
+    b = bench(cfg, link=NoHeartbeatLink(EmulatedDSP(cfg)))
     out = b.run(1000, until=lambda o: o.state is S.FAULT)
     assert out.fault == F.DSP_HEARTBEAT
     assert b.t == pytest.approx(cfg.safety.heartbeat_timeout, abs=0.003)
