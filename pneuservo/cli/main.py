@@ -39,7 +39,8 @@ def _chosen(argv: list[str]) -> str | None:
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """Only the chosen subcommand's module is imported, so one command's imports never cost
     (or break) another; the full listing for --help imports them all."""
-    parser = argparse.ArgumentParser(prog="pneuservo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="pneuservo", description="Real-time DSC/MDSC position control of a pneumatic cylinder servo.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     chosen = _chosen(argv)
