@@ -25,6 +25,9 @@ PROBE = [sys.executable, "-m", "hal.bench.probe"]
 # The 1 kHz bench processes run under SCHED_FIFO where allowed, as on a rig PC: this machine
 # is shared, and under a normal policy the other load decides the sensor rate.
 RT = ["--realtime", "10"] if os.geteuid() == 0 else []
+# The bench clients account for every frame; a shared VM can stall a vCPU for tens of ms
+# (seen: 22 ms on a quiet CI machine), which must not end the run as a sensor time-out.
+STALL_TOLERANT = ["--set", "rig.sensor_timeout=0.25"]
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ import textwrap
 
 import pytest
 
-from conftest import PNEUSERVO, PROBE, REPO, RT, finish, last_json
+from conftest import PNEUSERVO, PROBE, REPO, RT, STALL_TOLERANT, finish, last_json
 from test_bench_udp import check_motion, check_stream, check_watchdog
 
 
@@ -37,7 +37,7 @@ def stop(proc: subprocess.Popen) -> dict:
 
 
 def probe(path: str, *args: str) -> dict:
-    res = subprocess.run(PROBE + ["--serial", path, *RT, *args], cwd=REPO, capture_output=True, text=True, timeout=40)
+    res = subprocess.run(PROBE + ["--serial", path, *RT, *STALL_TOLERANT, *args], cwd=REPO, capture_output=True, text=True, timeout=40)
     assert res.returncode == 0, res.stderr
     return last_json(res.stdout)
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import PNEUSERVO, PROBE, REPO, RT, finish, last_json
+from conftest import PNEUSERVO, PROBE, REPO, RT, STALL_TOLERANT, finish, last_json
 from hal.config import RigConfig
 from hal.sim.dsp import FaultCode
 
@@ -35,7 +35,7 @@ def stop_dsp(proc: subprocess.Popen) -> dict:
 
 
 def probe(ns, *args: str, timeout: float = 40.0) -> dict:
-    res = ns.run(PROBE + ["-i", "udp_multicast", "-c", ns.group, *RT, *args], cwd=REPO,
+    res = ns.run(PROBE + ["-i", "udp_multicast", "-c", ns.group, *RT, *STALL_TOLERANT, *args], cwd=REPO,
                  capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, res.stderr
     return last_json(res.stdout)

@@ -29,7 +29,9 @@ def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
     # Overrun supervision is the supervisor's tests' business; here a burst of them (a shared CI
     # machine stalls its vCPUs for ms at a time, SCHED_FIFO or not) must not stop the transport check.
     run = start(netns, rundir, "run", "-i", "udp_multicast", "-c", netns.group, "--socket",
-                str(rundir / "s.sock"), "--enable", "--set", "safety.overrun_max=1000")
+                str(rundir / "s.sock"), "--enable", "--set", "safety.overrun_max=1000",
+                # and a vCPU stall of tens of ms must not end it as a stale sensor either
+                "--set", "safety.sensor_timeout=0.25", "--set", "rig.sensor_timeout=0.25")
     try:
         st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
         x0 = st["x"]
