@@ -169,6 +169,7 @@ def test_a_half_closed_client_gets_its_answers(daemon):
 
 def test_many_clients_at_once_are_all_answered_and_the_excess_refused(daemon):
     socks = [daemon.connect() for _ in range(20)]
+    files = [s.makefile("rb") for s in socks]
     time.sleep(0.3)  # let the service accept them all before anyone writes
     try:
         for i, s in enumerate(socks):
@@ -178,8 +179,7 @@ def test_many_clients_at_once_are_all_answered_and_the_excess_refused(daemon):
             except BrokenPipeError:
                 pass  # one of the excess: told and closed already
         served, refused = 0, 0
-        for i, s in enumerate(socks):
-            f = s.makefile("rb")
+        for i, f in enumerate(files):
             first = json.loads(f.readline())
             if first == {"id": None, "ok": False, "error": "too many clients (16)"}:
                 refused += 1
@@ -188,6 +188,8 @@ def test_many_clients_at_once_are_all_answered_and_the_excess_refused(daemon):
             assert sorted([(first["id"], first["ok"]), (second["id"], second["ok"])]) == [(i, True), (100 + i, True)]
             served += 1
     finally:
+        for f in files:
+            f.close()  # a socket with an open makefile() stays open after close(): the next test would find 16
         for s in socks:
             s.close()
     assert (served, refused) == (16, 4)

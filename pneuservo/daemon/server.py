@@ -211,9 +211,10 @@ class SocketServer:
         for fd in set(loop_fds) - self._loop_fds:
             self.sel.register(fd, selectors.EVENT_READ, "loop")
         self._loop_fds = set(loop_fds)
+        pending_accept = False
         for key, mask in self.sel.select(timeout):
             if key.data == "listen":
-                self.accept()
+                pending_accept = True  # after the clients: one that just hung up frees its place first
             elif key.data == "wake":
                 try:
                     self._wake_r.recv(4096)
@@ -231,6 +232,8 @@ class SocketServer:
                 want = selectors.EVENT_READ | (selectors.EVENT_WRITE if c.out else 0)
                 if self.sel.get_key(c.sock).events != want:
                     self.sel.modify(c.sock, want, c)
+        if pending_accept:
+            self.accept()
 
     def accept(self) -> None:
         assert self.listener is not None
