@@ -104,3 +104,11 @@ def test_check_config_cli_prints_model_and_conditions():
     assert "natural frequency" in out and "velocity gain" in out
     assert "Lyapunov sufficient conditions (DSC, eqs 38-39)" in out
     assert "Lyapunov sufficient conditions (MDSC, eqs 47-48, mu = 1)" in out
+
+
+def test_an_unprintable_unknown_key_still_gives_one_line(tmp_path, capsys):
+    path = tmp_path / "odd.yaml"
+    path.write_text('controller:\n  "k\\nx": 1\n')
+    assert main(["check-config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "controller.'k\\nx': unknown key" in err

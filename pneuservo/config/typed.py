@@ -141,7 +141,8 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
         if key not in fields:
             hint = difflib.get_close_matches(str(key), list(fields), n=1)
             extra = f" (did you mean {hint[0]!r}?)" if hint else f" (known: {', '.join(fields)})"
-            raise BuildError(_join(path, str(key)), f"unknown key{extra}")
+            shown = str(key) if str(key).isprintable() and len(str(key)) <= 60 else repr(str(key)[:60])
+            raise BuildError(_join(path, shown), f"unknown key{extra}")  # one line, whatever the key
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         sub = _join(path, name)
