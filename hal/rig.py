@@ -87,6 +87,9 @@ class Rig(Closeable):
         self.stats = {"frames": 0, "lost": 0, "reboots": 0, "out_of_range": 0, "timeouts": 0,
                       "commands": 0, "faults": 0}
         self._cmd_seq = 0
+        # The command last sent, as the DSP was asked to apply it (for telemetry and status).
+        self.last_voltage = self.regulator.safe_voltage
+        self.last_valve: ValvePosition = self.valve.safe
         self._t_frame = self.clock()  # no frame yet: the age counts from construction
         self._t_heartbeat = -math.inf
         self._t_start = self._t_frame
@@ -224,6 +227,7 @@ class Rig(Closeable):
 
     def _send_command(self, voltage: float, valve: ValvePosition, enable: bool) -> None:
         self._cmd_seq += 1
+        self.last_voltage, self.last_valve = voltage, valve
         self.link.send(CommandFrame(self._cmd_seq, voltage, valve, enable))
 
     # -- resources ---------------------------------------------------------------------

@@ -108,8 +108,6 @@ class Loop:
         self.watchdog = notify.watchdog_interval()
         self.last_state: DriveState | None = None
         self.out = None  # the drive's (reused) DriveOutput, for the stop path
-        self.voltage = rig.regulator.safe_voltage
-        self.valve = float(rig.valve.safe)
 
     def run(self) -> int:
         cfg_rt = self.cfg.realtime
@@ -148,18 +146,15 @@ class Loop:
             if out.active and rig.state == RigState.ACTIVE:
                 try:
                     rig.write(out.u)
-                    valve = rig.valve.selector.valve
-                    self.valve = float(valve)
-                    self.voltage = rig.regulator.voltage(rig.valve.set_pressure(out.u, valve))
                 except CommandError as exc:  # a non-finite u: the rig went safe itself
                     drive.fault(t, self.code_write, str(exc), out.u)
-                    self._safe()
+                    rig.safe()
             else:
-                self._safe()
+                rig.safe()
             c3 = clock()
             if push is not None:
                 push(t, out.x_ref, sample.x, out.x1, out.x2, out.x3, out.u if out.active else 0.0,
-                     self.voltage, self.valve, sample.p1, sample.p2, STATE_CODES[out.state], float(out.fault),
+                     rig.last_voltage, float(rig.last_valve), sample.p1, sample.p2, STATE_CODES[out.state], float(out.fault),
                      timer.latency * 1e-9, (c1 - c0) * 1e-9, (c2 - c1) * 1e-9, (c3 - c2) * 1e-9,
                      float(timer.overruns))
             c4 = clock()
@@ -206,18 +201,13 @@ class Loop:
 
     # -- pieces of the cycle that run rarely -------------------------------------------
 
-    def _safe(self) -> None:
-        self.rig.safe()
-        self.voltage = self.rig.regulator.safe_voltage
-        self.valve = float(self.rig.valve.safe)
-
     def push_final(self, t: float) -> None:
         """One last telemetry record after the stop: the safe output that was written and the
         drive's final state, so a recording always ends with what the rig was left in."""
         out, s = self.out, self.rig.sample
         if self.telemetry is None or out is None:
             return
-        self.telemetry.push(t, out.x_ref, s.x, out.x1, out.x2, out.x3, 0.0, self.voltage, self.valve, s.p1,
+        self.telemetry.push(t, out.x_ref, s.x, out.x1, out.x2, out.x3, 0.0, self.rig.last_voltage, float(self.rig.last_valve), s.p1,
                             s.p2, STATE_CODES[self.drive.state], float(out.fault), 0.0, 0.0, 0.0, 0.0,
                             float(self.timer.overruns))
 
@@ -265,7 +255,7 @@ class Loop:
         d = self.drive.status()
         d["loop"] = self.stats.brief()
         d["rig"] = {"x": self.rig.sample.x, "age": self.rig.sample.age, "state": self.rig.state.value,
-                    "voltage": self.voltage, "valve": self.valve, **self.rig.stats}
+                    "voltage": self.rig.last_voltage, "valve": float(self.rig.last_valve), **self.rig.stats}
         return d
 
     def _notify_state(self, out) -> None:
@@ -381,11 +371,11 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
         loop.ipc.event("stop_disable_failed", error=f"{type(exc).__name__}: {exc}")
     if not loop.rig.closed:
         loop.rig.deactivate()
-        loop._safe()
+        loop.rig.safe()
     loop.push_final(t + loop.timer.period * 1e-9)
     reason = signal.Signals(flags.signal).name if flags.signal else "duration"
     final = {"reason": reason, "t": t, "state": loop.drive.state.value, "cpu": cpu,
-             "rig": {"voltage": loop.voltage, "valve": loop.valve, "state": loop.rig.state.value,
+             "rig": {"voltage": loop.rig.last_voltage, "valve": float(loop.rig.last_valve), "state": loop.rig.state.value,
                      **loop.rig.stats},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
              "loop": loop.stats.summary()}
