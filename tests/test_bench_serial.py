@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from conftest import PNEUSERVO, PROBE, REPO, RT, STALL_TOLERANT, finish, last_json
-from test_bench_udp import check_motion, check_stream, check_watchdog
+from test_bench_udp import LONG_RUN, LONG_RUN_WATCHDOG, check_motion, check_stream, check_watchdog
 
 
 @pytest.fixture
@@ -45,11 +45,11 @@ def probe(path: str, *args: str) -> dict:
 @pytest.mark.slow
 def test_sim_plant_and_a_client_for_5_s_on_a_pty(dsp_pty):
     proc, path = dsp_pty
-    rep = probe(path, "--duration", "5", "--silence", "0.3")
+    rep = probe(path, "--duration", "5", "--silence", "0.3", *LONG_RUN)
     summary = stop(proc)
     check_stream(rep)
     check_motion(rep)
-    check_watchdog(rep, summary)
+    check_watchdog(rep, summary, LONG_RUN_WATCHDOG)
     assert summary["link_drops"] == 0 and rep["link"]["bad_frames"] == 0
 
 

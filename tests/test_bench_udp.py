@@ -52,14 +52,21 @@ def check_stream(rep: dict, rate: bool = True) -> None:
         assert span > 0.99 * 1000 * rep["duration"]
 
 
-def check_watchdog(rep: dict, dsp: dict) -> None:
+# The 5 s runs check the stream and the motion; a vCPU stall of more than the default 50 ms
+# between two commands would trip the DSP's watchdog early there (it did, once in ~15 runs).
+# They run with this timeout; test_watchdog_trips_cross_process keeps the default.
+LONG_RUN_WATCHDOG = 0.2
+LONG_RUN = ["--set", f"rig.watchdog_timeout={LONG_RUN_WATCHDOG}"]
+
+
+def check_watchdog(rep: dict, dsp: dict, timeout: float = RIG.watchdog_timeout) -> None:
     """Commands stopped: the DSP went safe within its timeout and said so."""
     assert rep["dsp_watchdog_trips"] == 1 and dsp["watchdog_trips"] == 1
     code, after = rep["faults"][-1]
-    assert code == FaultCode.WATCHDOG and after <= RIG.watchdog_timeout + DT  # by the DSP's own clock
+    assert code == FaultCode.WATCHDOG and after <= timeout + DT  # by the DSP's own clock
     assert rep["watchdog_after"] is not None
     # Seen by the client: transport and the scheduling of a shared machine on top.
-    assert rep["watchdog_after"] < RIG.watchdog_timeout + 0.1
+    assert rep["watchdog_after"] < timeout + 0.1
     assert rep["dsp_state"] == "SAFE" and rep["dsp_flags"] & 1  # Status.WATCHDOG
     assert dsp["voltage"] == 0.0 and dsp["valve"] == dsp["safe_valve"] == RIG.valve.safe
 
@@ -73,11 +80,11 @@ def check_motion(rep: dict) -> None:
 @pytest.mark.slow
 def test_sim_plant_and_a_client_for_5_s(netns):
     dsp = start_dsp(netns)
-    rep = probe(netns, "--duration", "5", "--silence", "0.3")
+    rep = probe(netns, "--duration", "5", "--silence", "0.3", *LONG_RUN)
     summary = stop_dsp(dsp)
     check_stream(rep)
     check_motion(rep)
-    check_watchdog(rep, summary)
+    check_watchdog(rep, summary, LONG_RUN_WATCHDOG)
     assert summary["rx_bad"] == 0 and summary["link_drops"] == 0
     assert summary["applied_ticks"]["A"] > 2000 and summary["applied_ticks"]["B"] > 2000
 
