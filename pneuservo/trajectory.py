@@ -28,7 +28,10 @@ import bisect
 import csv
 import dataclasses
 import difflib
+import io
 import math
+import os
+import stat
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar, get_type_hints
@@ -204,34 +207,68 @@ class Move(Trajectory):
                      v + s * (a + s * j / 2.0), a + s * j, j)
 
 
+MAX_PROFILE = 4 << 20  # bytes: a profile file beyond this is refused (~100k rows of t,x)
+_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISDIR, "a directory"), (stat.S_ISSOCK, "a socket"))
+
+
+def read_regular(path: str, limit: int = MAX_PROFILE) -> str:
+    """The text of a regular file of at most ``limit`` bytes; Invalid('file') for anything
+    else. Checked before it is opened (opening a device can act on it), opened
+    O_NONBLOCK (a FIFO swapped in since never blocks the open) and checked again on the open
+    descriptor, so the service's single thread never waits on a writer that never comes."""
+    try:
+        st = os.stat(path)
+        if stat.S_ISREG(st.st_mode):
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+            try:
+                st = os.fstat(fd)
+                if stat.S_ISREG(st.st_mode) and st.st_size <= limit:
+                    data = os.read(fd, limit + 1)
+                    if len(data) > limit:
+                        st = os.fstat(fd)  # it grew while we read
+            finally:
+                os.close(fd)
+    except OSError as exc:
+        raise Invalid("file", f"cannot read {path!r}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a regular file")
+        raise Invalid("file", f"{path!r} is {kind}: only a regular file is read")
+    if st.st_size > limit or len(data) > limit:
+        raise Invalid("file", f"{path!r} is larger than {limit} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise Invalid("file", f"cannot read {path!r}: not UTF-8 text") from None
+
+
 def _read_profile(path: str) -> tuple[list[float], list[float]]:
-    """t, x columns of a CSV file; an optional header line and '#' comments are skipped."""
+    """t, x columns of a CSV file; an optional header line and '#' comments are skipped.
+    Errors name the line, never its content: the daemon reads the file with its own
+    rights, and a refusal goes back to the client."""
     ts: list[float] = []
     xs: list[float] = []
+    text = read_regular(path)
     try:
-        with open(path, newline="") as fh:
-            for lineno, row in enumerate(csv.reader(fh), 1):
-                if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+        for lineno, row in enumerate(csv.reader(io.StringIO(text, newline="")), 1):
+            if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
+                continue
+            if len(row) != 2:
+                raise Invalid("file", f"{path}:{lineno}: expected 2 columns t,x, got {len(row)}")
+            try:
+                t, x = float(row[0]), float(row[1])
+            except ValueError:
+                if not ts and [c.strip().lower() for c in row] == ["t", "x"]:
                     continue
-                if len(row) != 2:
-                    raise Invalid("file", f"{path}:{lineno}: expected 2 columns t,x, got {len(row)}")
-                try:
-                    t, x = float(row[0]), float(row[1])
-                except ValueError:
-                    if not ts and [c.strip().lower() for c in row] == ["t", "x"]:
-                        continue
-                    raise Invalid("file", f"{path}:{lineno}: not a number in {','.join(row)!r}") from None
-                if not (math.isfinite(t) and math.isfinite(x)):
-                    raise Invalid("file", f"{path}:{lineno}: values must be finite")
-                if ts and t <= ts[-1]:
-                    raise Invalid("file", f"{path}:{lineno}: t must increase strictly, got {t} after {ts[-1]}")
-                ts.append(t)
-                xs.append(x)
-    except (OSError, UnicodeDecodeError, csv.Error, ValueError) as exc:
-        if isinstance(exc, Invalid):
-            raise
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise Invalid("file", f"cannot read {path!r}: {reason}") from None
+                raise Invalid("file", f"{path}:{lineno}: not a number in t,x") from None
+            if not (math.isfinite(t) and math.isfinite(x)):
+                raise Invalid("file", f"{path}:{lineno}: values must be finite")
+            if ts and t <= ts[-1]:
+                raise Invalid("file", f"{path}:{lineno}: t must increase strictly, got {t} after {ts[-1]}")
+            ts.append(t)
+            xs.append(x)
+    except csv.Error as exc:
+        raise Invalid("file", f"cannot read {path!r}: {exc}") from None
     if len(ts) < 2:
         raise Invalid("file", f"{path}: needs at least 2 rows of t,x, got {len(ts)}")
     return ts, xs

@@ -253,3 +253,42 @@ def test_parser_garbage_raises_only_command_error(text: str) -> None:
 @given(kind=st.sampled_from(list(KINDS)), tail=st.text(alphabet="=,:.-+e0123456789abfinx _", max_size=40))
 def test_parser_near_miss_garbage(kind: str, tail: str) -> None:
     _expect_only_command_error(f"{kind}:{tail}")
+
+
+def test_profile_reads_regular_files_only_and_never_blocks(tmp_path) -> None:
+    """A FIFO with no writer would block open() and read() for ever: the service's single
+    thread reads profiles, so every kind of non-regular file is refused in one line."""
+    import os
+    import signal
+
+    fifo = tmp_path / "fifo.csv"
+    os.mkfifo(fifo)
+    big = tmp_path / "big.csv"
+    big.write_text("0,0\n" * (1 << 20) + "1,1\n")  # 4 MiB + 4 bytes
+    cases = [(fifo, "is a FIFO"), (tmp_path, "is a directory"), ("/dev/zero", "is a character device"),
+             (big, "larger than 4194304 bytes")]
+    old = signal.signal(signal.SIGALRM, lambda *_: pytest.fail("the profile reader blocked"))
+    signal.alarm(10)
+    try:
+        for path, reason in cases:
+            with pytest.raises(CommandError) as info:
+                parse(f"profile:file={path}")
+            assert reason in str(info.value) and "\n" not in str(info.value)
+            assert "only a regular file" in str(info.value) or "larger" in str(info.value)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def test_profile_errors_never_quote_the_file(tmp_path) -> None:
+    """The daemon reads a profile with its own rights and sends the refusal to the client:
+    a file that is not a profile must not come back in the message."""
+    secret = tmp_path / "secret"
+    secret.write_text("root:SECRET-HASH:19000:0:99999:7:::\n")
+    with pytest.raises(CommandError) as info:
+        parse(f"profile:file={secret}")
+    assert "SECRET" not in str(info.value) and "expected 2 columns" in str(info.value)
+    secret.write_text("0,0\nSECRET,1\n")
+    with pytest.raises(CommandError) as info:
+        parse(f"profile:file={secret}")
+    assert "SECRET" not in str(info.value) and "not a number" in str(info.value)

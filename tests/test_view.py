@@ -349,3 +349,25 @@ def test_the_stream_sends_status_and_decimated_telemetry(view):
     assert len(t) > 50 and np.all(dt > 0) and np.median(dt) == pytest.approx(0.005, abs=1e-4)  # 1 kHz / 5
     x = events["data"][-1]["cols"]["x"]
     assert all(0.0 < v < 0.3 for v in x)
+
+
+def test_the_token_is_checked_before_the_request_is_parsed_or_a_file_opened(view, tmp_path):
+    """The attack: a page without the token sent a trajectory whose profile is a 0600 root
+    file, and read the file back through the validation's error. Now the token comes first:
+    a refusal names no file content, and a malformed request without a token is a 401, not
+    a validation error (so nothing was built)."""
+    secret = tmp_path / "shadow"
+    secret.write_text("root:SECRET-HASH:19000:0:99999:7:::\n")
+    os.chmod(secret, 0o600)
+    body = {"id": 9, "cmd": "trajectory", "args": {"spec": f"profile:file={secret}"}}
+    for tok, want in ((None, 401), ("not-the-token", 403)):
+        code, reply = command(view, body, tok)
+        assert code == want and reply["id"] == 9 and "SECRET" not in json.dumps(reply), reply
+        assert reply["error"].startswith("trajectory: refused:")
+    code, reply = command(view, {"id": 10, "cmd": "gains", "args": {"kind": "nope"}})
+    assert code == 401 and reply["id"] == 10  # not a 400: the body was never validated
+    code, _, data = request(view, "POST", "/api/command", b"[not json", {})
+    assert code == 401
+    tok = token.read_token(daemon_token(view))
+    code, reply = command(view, body, tok)  # with the token: validated, refused, still no content
+    assert code == 400 and "SECRET" not in json.dumps(reply) and "expected 2 columns" in reply["error"]

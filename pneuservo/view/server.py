@@ -13,13 +13,14 @@ ordinary POSTs.
 Every request is bounded and checked before anything else: the Host header must name this
 server (so a DNS-rebinding page cannot reach it), a POST must be application/json from this
 origin (so no other site's form or script can send one without a CORS preflight, which is
-never granted), at most MAX_BODY bytes, validated like a socket line (link.validate), and,
-unless it is read-only, carry the daemon's token (pneuservo.view.token).
+never granted), at most MAX_BODY bytes, carry the daemon's token (pneuservo.view.token)
+unless it is read-only, and only then be validated like a socket line (link.validate).
 """
 
 from __future__ import annotations
 
 import ipaddress
+import json
 import socket
 import threading
 from http import HTTPStatus
@@ -54,6 +55,20 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return host == "localhost"
+
+
+def peek(body: bytes) -> tuple[Any, str]:
+    """(id, cmd name) of a request body, or (None, "") where they are not plain values: read
+    before the token check, so nothing is built and nothing is opened."""
+    try:
+        obj = json.loads(body)
+    except (ValueError, RecursionError):
+        return None, ""
+    if not isinstance(obj, dict):
+        return None, ""
+    req_id, name = obj.get("id"), obj.get("cmd")
+    req_id = req_id if isinstance(req_id, (int, str)) and not isinstance(req_id, bool) and len(str(req_id)) <= 64 else None
+    return req_id, name[:40] if isinstance(name, str) else ""
 
 
 class ViewServer(ThreadingHTTPServer):
@@ -226,23 +241,37 @@ class Handler(BaseHTTPRequestHandler):
             ok, why = token.check(presented, self.server.token_file())
             self.send_json(HTTPStatus.OK if ok else HTTPStatus.FORBIDDEN, {"ok": ok, "error": why})
             return
+        if not self.authorised(body, presented):
+            return
         try:
             req_id, name, args = validate(body, self.server.cfg)
         except RequestError as exc:
             self.refuse(HTTPStatus.BAD_REQUEST, str(exc), exc.req_id)
             return
-        if name not in READ_ONLY:
-            ok, why = token.check(presented, self.server.token_file())
-            if not ok:
-                code = HTTPStatus.UNAUTHORIZED if not presented else HTTPStatus.FORBIDDEN
-                self.refuse(code, f"{name}: refused: {why}", req_id)
-                return
         try:
             reply = self.server.link.command(name, args)
         except CommandError as exc:
             self.refuse(HTTPStatus.SERVICE_UNAVAILABLE, str(exc), req_id)
             return
         self.send_json(HTTPStatus.OK, {"id": req_id, **reply})
+
+    def authorised(self, body: bytes, presented: str | None) -> bool:
+        """The token is checked before the request is validated: validation builds the
+        command, and a trajectory's profile opens a file, whose errors must not reach a page
+        without the token. Without a token only a read-only command passes: its name (and
+        id, for the reply) is all that is read of the body before the check."""
+        if presented:
+            ok, why = token.check(presented, self.server.token_file())
+            if not ok:
+                req_id, name = peek(body)
+                self.refuse(HTTPStatus.FORBIDDEN, f"{name or 'command'}: refused: {why}", req_id)
+            return ok
+        req_id, name = peek(body)
+        if name in READ_ONLY:
+            return True
+        _, why = token.check(None, self.server.token_file())
+        self.refuse(HTTPStatus.UNAUTHORIZED, f"{name or 'command'}: refused: {why}", req_id)
+        return False
 
     def read_body(self) -> bytes | None:
         """The request body if it is a bounded JSON body from this origin; else refused (None)."""
