@@ -94,3 +94,5 @@ class RigConfig:
                                  doc="the rig goes safe and raises when no sensor frame came for this long")
     status_period: float = spec(0.1, gt=0, le=10, unit="s", doc="heartbeat and status period, both ways")
     reboot_time: float = spec(0.05, ge=0, le=10, unit="s", doc="emulated DSP: time spent in BOOT after a reboot")
+    overpressure: float = spec(8e5, gt=0, unit="Pa abs",
+                               doc="the DSP's pressure switch: a chamber reading above it puts the DSP in FAULT")

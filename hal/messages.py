@@ -109,6 +109,11 @@ class InjectKind(enum.IntEnum):
     IMPULSE = 8  # force [N] for duration [s]
     STEP = 9  # force [N] from now on (or for duration)
     SINE = 10  # force amplitude [N] at frequency [Hz]
+    OVERPRESSURE = 11  # chamber 1 reads magnitude [Pa abs] (0: 1.1 x rig.overpressure)
+    END_STOP = 12  # the end-stop switch is closed
+    JUMP = 13  # magnitude [m] added to the position reading
+    HEARTBEAT = 14  # the DSP's heartbeat stops (sensor frames go on)
+    COMMAND_LOSS = 15  # magnitude: fraction of the PC's messages the DSP never hears
 
 
 @dataclass(slots=True)

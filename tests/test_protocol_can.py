@@ -129,8 +129,9 @@ def test_out_of_range_values_are_rejected_by_the_receiver() -> None:
     assert dsp.decode(arb, data) is None
     arb, data = dsp.encode(SensorFrame(0, 5.0, 2e6, 1e5), strict=False)
     assert pc.decode(arb, data) is None
-    # a raw DspState 5 and an unknown Inject kind, with valid CRC and counter
-    for name, codec, rx, raw in (("DspStatus", dsp, pc, 5 << 12 | 2 << 8), ("Inject", pc, dsp, 12 << 12 | 1 << 8)):
+    # a raw DspState 5 and a DSP watchdog of 0 ms (every Inject kind of the 4 bits is in use), with
+    # valid CRC and counter
+    for name, codec, rx, raw in (("DspStatus", dsp, pc, 5 << 12 | 2 << 8), ("DspConfig", pc, dsp, 1 << 8)):
         arb = codec.entries[name].arb_id
         data = bytearray(raw.to_bytes(8, "little"))
         data[0] = crc8_e2e(arb, data)

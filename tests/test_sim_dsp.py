@@ -249,10 +249,100 @@ def test_same_seed_same_frames(cfg):
 
 
 @pytest.mark.parametrize("bad", [Inject(InjectKind.DELAY, math.nan), Inject(InjectKind.DELAY, 5.0),
-                                 Inject(InjectKind.NOISE, 1e-3, duration=-1.0), Inject(11, 1.0),
+                                 Inject(InjectKind.NOISE, 1e-3, duration=-1.0), Inject(16, 1.0),
+                                 Inject(InjectKind.OVERPRESSURE, 0.0), Inject(InjectKind.COMMAND_LOSS, 1.5),
                                  Inject(InjectKind.SINE, 5.0, frequency=math.inf)])
 def test_bad_injections_are_counted_and_ignored(cfg, bad: Inject):
     dsp = EmulatedDSP(cfg, seed=16)
     dsp.on_message(bad)
     assert dsp.rx_bad == 1 and dsp.until == [0] * len(InjectKind)
     assert len(frames(run(dsp, 20))) == 20
+
+
+# -- the injections the fault report needs, each with the tick it was taken at --------------
+
+def events(dsp: EmulatedDSP) -> list[tuple[int, str]]:
+    out = list(dsp.events)
+    dsp.events.clear()
+    return out
+
+
+def test_overpressure_trips_the_dsps_pressure_switch_and_latches(cfg):
+    dsp = EmulatedDSP(cfg, seed=20)
+    cmd = CommandFrame(0, 1.0, Valve.A)
+    run(dsp, 50, cmd)
+    events(dsp)
+    t0 = dsp.ticks
+    dsp.on_message(Inject(InjectKind.OVERPRESSURE, 1.1 * cfg.rig.overpressure, duration=0.01))
+    out = run(dsp, 1, cmd)
+    assert frames(out)[0].p1 == pytest.approx(1.1 * cfg.rig.overpressure)
+    assert frames(out)[0].status & Status.OVERPRESSURE
+    assert dsp.state == DspState.FAULT and dsp.voltage == 0.0 and dsp.valve == dsp.safe_valve
+    assert of(out, Fault) == [Fault(FaultCode.OVERPRESSURE, pytest.approx(1.1 * cfg.rig.overpressure))]
+    assert events(dsp) == [(t0, "inject overpressure"), (t0 + 1, "state FAULT")]
+    run(dsp, 50, cmd)  # the reading is back, the switch stays latched
+    assert dsp.state == DspState.FAULT and dsp.flags & Status.OVERPRESSURE
+    dsp.on_message(DspConfig(0.05, Valve.B, reset_fault=True))
+    assert dsp.state == DspState.SAFE and not dsp.flags & Status.OVERPRESSURE
+
+
+def test_overpressure_below_the_switch_only_reads_high(cfg):
+    dsp = EmulatedDSP(cfg, seed=21)
+    cmd = CommandFrame(0, 1.0, Valve.A)
+    run(dsp, 10, cmd)
+    dsp.on_message(Inject(InjectKind.OVERPRESSURE, 0.9 * cfg.rig.overpressure, duration=0.005))
+    out = frames(run(dsp, 10, cmd))
+    assert [f.p1 == pytest.approx(0.9 * cfg.rig.overpressure) for f in out] == [True] * 5 + [False] * 5
+    assert dsp.state == DspState.ACTIVE and not any(f.status & Status.OVERPRESSURE for f in out)
+
+
+def test_end_stop_switch_is_a_flag_for_its_duration(cfg):
+    dsp = EmulatedDSP(cfg, seed=22)
+    cmd = CommandFrame(0, 1.0, Valve.A)
+    run(dsp, 10, cmd)
+    dsp.on_message(Inject(InjectKind.END_STOP, duration=0.003))
+    out = frames(run(dsp, 6, cmd))
+    assert [bool(f.status & Status.END_STOP) for f in out] == [True] * 3 + [False] * 3
+    assert dsp.state == DspState.ACTIVE  # the PC decides: it quick-stops
+
+
+def test_position_jump_offsets_the_reading_only(cfg):
+    dsp = EmulatedDSP(cfg, seed=23)
+    run(dsp, 10)
+    x = dsp.plant.states[0]
+    dsp.on_message(Inject(InjectKind.JUMP, 0.02, duration=0.001))
+    out = frames(run(dsp, 2))
+    assert out[0].x - x == pytest.approx(0.02, abs=1e-4) and out[1].x == pytest.approx(x, abs=1e-4)
+    assert out[0].status & Status.INJECTED
+
+
+def test_dead_heartbeat_task_keeps_the_sensor_stream(cfg):
+    dsp = EmulatedDSP(cfg, seed=24)
+    dsp.on_message(Inject(InjectKind.HEARTBEAT, duration=0.5))
+    out = run(dsp, 1000)
+    assert len(frames(out)) == 1000 and len(of(out, DspStatus)) == 10
+    assert len(of(out, Heartbeat)) == 5  # the last 0.5 s only
+
+
+def test_command_loss_trips_the_watchdog_from_the_injection(cfg):
+    dsp = EmulatedDSP(cfg, seed=25)
+    cmd = CommandFrame(0, 1.0, Valve.A)
+    run(dsp, 20, cmd)
+    events(dsp)
+    t0 = dsp.ticks
+    dsp.on_message(Inject(InjectKind.COMMAND_LOSS, 1.0, duration=0.2))
+    run(dsp, 100, cmd)
+    assert dsp.state == DspState.SAFE and dsp.watchdog_trips == 1
+    ev = events(dsp)
+    assert ev[0] == (t0, "inject command_loss") and ev[1][1] == "state SAFE"
+    assert ev[1][0] - (t0 - 1) == round(cfg.rig.watchdog_timeout / dsp.dt)  # from the last command heard
+    run(dsp, 150, cmd)
+    assert dsp.state == DspState.ACTIVE  # commands heard again
+
+
+def test_safe_request_is_an_event(cfg):
+    dsp = EmulatedDSP(cfg, seed=26)
+    run(dsp, 5, CommandFrame(0, 1.0, Valve.A))
+    events(dsp)
+    run(dsp, 3, CommandFrame(10, 0.0, Valve.B, enable=False))
+    assert events(dsp) == [(5, "safe request"), (5, "state SAFE")]

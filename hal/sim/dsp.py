@@ -17,7 +17,8 @@ State machine (hal.messages.DspState):
 - ACTIVE: applies each valid command; ``enable=False`` returns it to SAFE; no valid command
   for ``watchdog_timeout`` trips the watchdog: outputs safe, Status.WATCHDOG set until the
   next valid command, a Fault(WATCHDOG) sent, ``watchdog_trips`` counted;
-- FAULT: a reading out of its configured range while ACTIVE; outputs safe, latched until a
+- FAULT: a reading out of its configured range, or a chamber pressure above
+  ``rig.overpressure`` (its pressure switch), while ACTIVE; outputs safe, latched until a
   DspConfig with ``reset_fault``;
 - BOOT: after an injected reboot the DSP is silent and deaf for ``rig.reboot_time``, then
   restarts with its sample number at 0 and Status.REBOOTED set for one status period.
@@ -25,6 +26,11 @@ State machine (hal.messages.DspState):
 Out-of-range commands (voltage outside the calibration, an unknown valve position) are
 counted in ``rx_bad``, flagged with Status.CMD_REJECTED until the next status, reported once
 per status period as Fault(CMD_RANGE), and never applied: the previous command stays.
+
+``events`` keeps (tick, what) for every injection, every change of state and every safe
+request (a command with ``enable=False`` after an enabling one), so that a fault report
+measures from the tick of the injection; the owner of the clock drains it (hal.sim.server
+writes it out with wall-clock times).
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from pneuservo.plant.base import Plant
 
 _FOREVER = 1 << 62
 MAX_DELAY = 1.0  # [s] longest injectable sensor delay
+EVENTS = 256  # events kept when nobody drains them
 
 
 class FaultCode(enum.IntEnum):
@@ -54,6 +61,7 @@ class FaultCode(enum.IntEnum):
     CMD_RANGE = 2  # value: the rejected voltage [V] (or valve code)
     SENSOR_RANGE = 3  # value: the offending reading (SI)
     REBOOT = 4  # value: reboot count
+    OVERPRESSURE = 5  # value: the higher chamber pressure [Pa abs]
 
 
 class EmulatedDSP:
@@ -82,6 +90,9 @@ class EmulatedDSP:
         self.reboots = 0
         self.pc_heartbeats = 0
         self.Fw = 0.0
+        self.events: deque[tuple[int, str]] = deque(maxlen=EVENTS)
+        self._state_seen = DspState.BOOT
+        self._enabled_seen = False
         self._clear_injections()
         self._boot()
 
@@ -132,6 +143,14 @@ class EmulatedDSP:
         """Take one message from the PC (already past the codec's CRC and counter check)."""
         if self.rebooting_until:
             return  # a rebooting DSP hears nothing
+        if self.until[InjectKind.COMMAND_LOSS] and self._active(InjectKind.COMMAND_LOSS) and \
+                self.rng.random() < self.magnitude[InjectKind.COMMAND_LOSS]:
+            return  # lost on the way
+        self._on_message(msg)
+        if self.state != self._state_seen:
+            self._note_state()
+
+    def _on_message(self, msg: Message) -> None:
         if type(msg) is CommandFrame:
             self._command(msg)
         elif type(msg) is Heartbeat:
@@ -155,6 +174,10 @@ class EmulatedDSP:
             return
         self.rx_ok += 1
         self.last_cmd_tick = self.ticks
+        if cmd.enable != self._enabled_seen:
+            self._enabled_seen = cmd.enable
+            if not cmd.enable:
+                self.events.append((self.ticks, "safe request"))
         if self.state == DspState.FAULT:
             return
         if not cmd.enable:
@@ -183,7 +206,7 @@ class EmulatedDSP:
         if msg.reset_fault and self.state == DspState.FAULT:
             self.state = DspState.SAFE
             self.fault_code = FaultCode.NONE
-            self.flags &= ~Status.SENSOR_FAULT
+            self.flags &= ~(Status.SENSOR_FAULT | Status.OVERPRESSURE)
         if self.state != DspState.ACTIVE:
             self._outputs_safe()
 
@@ -198,6 +221,11 @@ class EmulatedDSP:
             raise ValueError(f"inject {kind.name}: parameters must be finite, duration >= 0")
         if kind == InjectKind.DELAY and not 0 <= inj.magnitude <= MAX_DELAY:
             raise ValueError(f"inject DELAY: {inj.magnitude} s outside [0, {MAX_DELAY}] s")
+        if kind in (InjectKind.LOSS, InjectKind.COMMAND_LOSS) and not 0 <= inj.magnitude <= 1:
+            raise ValueError(f"inject {kind.name}: fraction {inj.magnitude} outside [0, 1]")
+        if kind == InjectKind.OVERPRESSURE and not inj.magnitude > 0:
+            raise ValueError(f"inject OVERPRESSURE: pressure {inj.magnitude} Pa must be > 0")
+        self.events.append((self.ticks, "inject " + kind.name.lower()))
         if kind == InjectKind.CLEAR:
             pending = list(self.delayed)
             self._clear_injections()
@@ -269,7 +297,8 @@ class EmulatedDSP:
         self._watchdog()
         self._sample(out)
         if (self.ticks - self.boot_tick) % self.status_ticks == 0:
-            out.append(Heartbeat(self.node, self.state, self.uptime))
+            if not (self.until[InjectKind.HEARTBEAT] and self._active(InjectKind.HEARTBEAT)):
+                out.append(Heartbeat(self.node, self.state, self.uptime))
             out.append(DspStatus(self.state, self.flags, self.rx_ok, self.rx_bad + self.link_bad,
                                  self.watchdog_trips, int(self.fault_code)))
             self.flags &= ~(Status.CMD_REJECTED | Status.REBOOTED)
@@ -277,9 +306,15 @@ class EmulatedDSP:
         if self._faults:
             out.extend(self._faults)
             self._faults.clear()
+        if self.state != self._state_seen:
+            self._note_state()
         if self.until[InjectKind.SILENCE] and self._active(InjectKind.SILENCE):
             return []
         return out
+
+    def _note_state(self) -> None:
+        self._state_seen = self.state
+        self.events.append((self.ticks, "state " + self.state.name))
 
     def _watchdog(self) -> None:
         if self.state == DspState.ACTIVE and self.ticks - self.last_cmd_tick >= self.watchdog_ticks:
@@ -308,6 +343,27 @@ class EmulatedDSP:
             x = self.position.cfg.x_max + 0.01
             p1 = p2 = 0.5 * self.pressure.cfg.p_min
             injected = True
+        if until[InjectKind.JUMP] and self._active(InjectKind.JUMP):
+            x += self.magnitude[InjectKind.JUMP]
+            injected = True
+        if until[InjectKind.OVERPRESSURE] and self._active(InjectKind.OVERPRESSURE):
+            p1 = self.magnitude[InjectKind.OVERPRESSURE]
+            injected = True
+        if until[InjectKind.END_STOP] and self._active(InjectKind.END_STOP):
+            self.flags |= Status.END_STOP
+            injected = True
+        else:
+            self.flags &= ~Status.END_STOP
+        p = p1 if p1 > p2 else p2
+        if p > self.cfg.rig.overpressure:  # the DSP's own pressure switch: latched like a range fault
+            self.flags |= Status.OVERPRESSURE
+            if self.state == DspState.ACTIVE:
+                self.state = DspState.FAULT
+                self._outputs_safe()
+                self.fault_code = FaultCode.OVERPRESSURE
+                self._faults.append(Fault(FaultCode.OVERPRESSURE, p))
+        elif self.state != DspState.FAULT:
+            self.flags &= ~Status.OVERPRESSURE
         if not (self.position.in_range(x) and self.pressure.in_range(p1) and self.pressure.in_range(p2)):
             self.flags |= Status.SENSOR_FAULT
             if self.state == DspState.ACTIVE:

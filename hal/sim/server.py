@@ -6,15 +6,18 @@ polls the link, hands every message to the DSP, ticks it once and sends what it 
 late period is caught up by running the next ones back to back, so the sensor rate stays
 1 kHz on average; more than ``MAX_LAG`` periods behind (the process was suspended), the
 clock re-anchors and the skipped periods count as ``overruns``. No threads: the signal
-handler only sets the stop flag.
+handler only sets the stop flag. With an ``events`` file, the DSP's events (injections, state
+changes, safe requests) go there as JSON lines with the CLOCK_MONOTONIC time of the period
+that saw them.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import time
-from typing import Any, Callable
+from typing import IO, Any, Callable
 
 from hal.link import Link
 from hal.messages import DspState, Valve
@@ -98,10 +101,12 @@ class Pacer:
 class Server:
     """Runs ``dsp`` on a wall clock over ``link`` (role 'dsp') until stopped or ``duration``."""
 
-    def __init__(self, dsp: EmulatedDSP, link: Link, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, dsp: EmulatedDSP, link: Link, clock: Callable[[], float] = time.monotonic,
+                 events: IO[str] | None = None) -> None:
         self.dsp = dsp
         self.link = link
         self.clock = clock
+        self.events = events
         self.stop = False
         self.pacer: Pacer | None = None
         self.applied_max_voltage = 0.0  # the highest voltage applied while ACTIVE
@@ -126,6 +131,8 @@ class Server:
                 dsp.link_bad = link_drops(link.stats)
             for msg in dsp.tick():
                 link.send(msg)
+            if dsp.events and self.events is not None:
+                self._write_events(self.clock())
             if dsp.state == DspState.ACTIVE:  # what the outputs did: garbage must never show here
                 if dsp.voltage > self.applied_max_voltage:
                     self.applied_max_voltage = dsp.voltage
@@ -134,6 +141,15 @@ class Server:
                 trips = dsp.watchdog_trips
                 self.watchdog_at = pacer.elapsed
         return self.summary(pacer.elapsed)
+
+    def _write_events(self, t: float) -> None:
+        """The DSP's new events, at ``t`` [s, CLOCK_MONOTONIC]: when this period's messages and
+        tick were done (tens of us after the injection was taken)."""
+        events = self.dsp.events
+        while events:
+            tick, what = events.popleft()
+            self.events.write(json.dumps({"t": t, "tick": tick, "event": what}) + "\n")
+        self.events.flush()
 
     def summary(self, elapsed: float) -> dict[str, Any]:
         dsp = self.dsp
@@ -150,9 +166,10 @@ class Server:
         }
 
 
-def serve(dsp: EmulatedDSP, link: Link, duration: float | None = None) -> dict[str, Any]:
+def serve(dsp: EmulatedDSP, link: Link, duration: float | None = None,
+          events: IO[str] | None = None) -> dict[str, Any]:
     """Run until SIGTERM/SIGINT or ``duration``; restores the previous signal handlers."""
-    server = Server(dsp, link)
+    server = Server(dsp, link, events=events)
     old = {s: signal.signal(s, server.request_stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         return server.run(duration)

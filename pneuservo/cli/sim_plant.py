@@ -57,6 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
     p.add_argument("--seed", type=int, help="plant and injection seed (default: simulator.seed)")
     p.add_argument("--realtime", type=int, metavar="PRIO", help="run under SCHED_FIFO at this priority (1-99)")
+    p.add_argument("--events", metavar="FILE",
+                   help="write the DSP's injections, state changes and safe requests to FILE (JSON lines)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -78,6 +80,10 @@ def main(args: argparse.Namespace) -> int:
     elif rig.backend == "sim":
         rig = dataclasses.replace(rig, backend="can")  # a process needs a bus: the configured CAN one
     cfg = dataclasses.replace(cfg, rig=rig)
+    try:
+        events = open(args.events, "w", encoding="utf-8") if args.events else None
+    except OSError as exc:
+        raise CommandError(f"--events {args.events}: {exc.strerror}") from None
     dsp = EmulatedDSP(cfg, seed=args.seed)
     link = open_link(rig, role="dsp")
     slave = -1
@@ -91,9 +97,11 @@ def main(args: argparse.Namespace) -> int:
         else:
             where = f"CAN {rig.can.interface}:{rig.can.channel}"
         print(f"sim-plant: serving on {where}, node {rig.can.node_id}", file=sys.stderr, flush=True)
-        summary = serve(dsp, link, args.duration)
+        summary = serve(dsp, link, args.duration, events)
     finally:
         link.close()
+        if events is not None:
+            events.close()
         if slave >= 0:
             os.close(slave)
     print(json.dumps(summary), flush=True)
