@@ -77,3 +77,30 @@ def test_loop_stats_record_summary_reset():
 def test_bad_histogram_shape():
     with pytest.raises(ValueError):
         Histogram(0, 1500, 1000)
+
+
+def test_write_latency_sleep_latency_and_cycles_without_a_sleep():
+    st_ = LoopStats(0.001)
+    for k in range(10):
+        st_.record(k * 1_000_000, 2 * US, 10 * US, 30 * US, 5 * US, 0, 0, 0, False, 0,
+                   sleep_latency=-1 if k == 3 else 50 * US)
+    s = st_.summary()
+    assert s["write_latency"]["max"] == pytest.approx(47e-6)  # wake latency + read + control + write
+    assert s["sleep_latency"]["n"] == 9 and s["no_sleep"] == 1
+    assert s["sleep_latency"]["p50"] == pytest.approx(50e-6)
+
+
+def test_a_reader_attached_to_shared_stats_sees_what_the_loop_records():
+    writer = LoopStats.create(0.001, shared=True)
+    try:
+        reader = LoopStats.attach(writer.name)
+        for k in range(1000):
+            writer.record(k * 1_000_000, (k % 100) * US, 10 * US, 20 * US, 5 * US, 0, 0, 0, k == 7, 0, 3 * US)
+        assert reader.summary() == writer.summary()
+        assert reader.brief()["overruns"] == 1 and reader.brief()["wake_p99"] == pytest.approx(99e-6)
+    finally:
+        writer.close()
+    assert writer.summary()["cycles"] == 1000  # the creator keeps its figures after the unlink
+    assert reader.cycles == 1000  # the reader's mapping outlives the unlink
+    with pytest.raises(FileNotFoundError):
+        LoopStats.attach(writer.name)

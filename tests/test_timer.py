@@ -119,3 +119,27 @@ def test_bad_arguments():
         Timer(0.0, Simulated())
     with pytest.raises(ValueError):
         RealTime(spin=-1.0)
+
+
+def test_sleep_latency_is_taken_before_the_spin_and_absent_without_a_sleep():
+    spin = 5e-4
+    timer = Timer(0.002, RealTime(spin=spin))
+    t_before = []
+    for _ in range(20):
+        t_before.append(time.monotonic_ns())
+        timer.wait()
+        # the sleep asked to end spin before the deadline; it returned at or after that, and the
+        # spin then took the loop to the deadline: the sleep's latency is not the wake's
+        assert timer.sleep_latency >= 0
+        assert timer.wake - timer.deadline <= max(0, timer.sleep_latency - round(spin * 1e9)) + 1_000_000
+    # the work runs into the spin window: no time is left to sleep (unless a host stall made
+    # it an overrun, which re-phases to a later slot and sleeps: tried again then)
+    timer = Timer(0.02, RealTime(spin=0.01))
+    tried = []
+    while len(tried) < 5 and not any(not overrun for overrun, _ in tried):
+        timer.wait()
+        time.sleep(0.012)
+        timer.wait()
+        tried.append((timer.overrun, timer.sleep_latency))
+    assert all(sleep == -1 for overrun, sleep in tried if not overrun), tried
+    assert not all(overrun for overrun, _ in tried), tried

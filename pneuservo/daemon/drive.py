@@ -29,6 +29,7 @@ from hal.messages import DspState
 from hal.rig import RigState
 from pneuservo.config.typed import Invalid, spec, to_dict
 from pneuservo.control.base import Reference
+from pneuservo.daemon import status
 from pneuservo.daemon.reference import Mode, ReferenceGenerator, horizon
 from pneuservo.daemon.supervisor import (BLOCKS_ENABLE, BLOCKS_RESET, FaultCode, FaultLevel, FaultRecord,
                                          Supervisor)
@@ -385,13 +386,7 @@ class Drive:
         return self.supervisor.count
 
     def status(self) -> dict:
-        g = self.gen
-        return {"state": self.state.value, "controller": self.kind, "mode": g.mode.value,
-                "fault": int(self.latched.code) if self.latched is not None else 0,
-                "fault_message": self.latched.message if self.latched is not None else "",
-                "active_faults": [r.code.name.lower() for r in self.active_faults()],
-                "x": self.x, "x_ref": self.out.x_ref, "target": g.target, "u": self.u,
-                "x1": self.x1, "x2": self.x2, "x3": self.x3, "motion_done": self.out.motion_done}
+        return status.drive_dict(self)  # the fields: pneuservo.daemon.status.DRIVE
 
     def signals(self) -> dict[str, float]:
         sig = {"x": self.x, "x_ref": self.out.x_ref, "u": self.u, "u_raw": self.u_raw, "x0": self.x0}

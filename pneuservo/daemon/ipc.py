@@ -8,6 +8,10 @@ that the next call flushes, and when that buffer is full the message is dropped 
 counted; the loop never waits on the service. Pickles are safe here: both ends are this
 program (the service is the loop's own child), nothing from a socket is ever unpickled.
 
+The loop's statistics live in a shared-memory LoopStats (``LoopEnd.stats``, attached read-only
+as ``ServiceEnd.stats``): the status the loop sends is raw numbers (pneuservo.daemon.status),
+and the service computes the percentiles from the shared histograms.
+
 ``make_channels()`` runs in the loop process before the service is spawned; the ServiceEnd
 pickles into the spawned child (its fds are passed with multiprocessing's DupFd), and the
 parent then closes its copies (``ServiceEnd.close()``, done by service.spawn), so
@@ -165,13 +169,14 @@ class _Receiver:
 class LoopEnd:
     """The loop process's side. Every method is non-blocking and cheap when idle."""
 
-    def __init__(self, cmd_r: int, rep_w: int, evt_w: int, telemetry: Any = None) -> None:
+    def __init__(self, cmd_r: int, rep_w: int, evt_w: int, telemetry: Any = None, stats: Any = None) -> None:
         self._cmd = _Receiver(cmd_r)
         self._rep = _Sender(rep_w, LOOP_PENDING)
         self._evt = _Sender(evt_w, LOOP_PENDING)
         self._poll = select.poll()
         self._poll.register(cmd_r, select.POLLIN)
         self.telemetry = telemetry  # telemetry.Ring (writer side) or None
+        self.stats = stats  # a shared LoopStats (the creator's side) or None
         self.bad_commands = 0
         self.service: tuple[str, str] | None = None  # ("ready", socket path) or ("failed", reason)
         self.dropped_status = 0
@@ -244,8 +249,9 @@ class LoopEnd:
         if not self._evt.send(("event", name, time.time(), fields)):
             self.dropped_events += 1
 
-    def status(self, d: dict) -> None:
-        if not self._evt.send(("status", d)):
+    def status(self, snap: tuple | dict) -> None:
+        """Publish the status: a pneuservo.daemon.status snapshot (raw numbers)."""
+        if not self._evt.send(("status", snap)):
             self.dropped_status += 1
 
     def request_reload(self) -> None:
@@ -263,6 +269,8 @@ class LoopEnd:
         if ring is not None:
             ring.close()
             getattr(ring, "unlink", lambda: None)()
+        if self.stats is not None:
+            self.stats.close()  # unlinked; the service's read-only mapping stays until it exits
 
     def __enter__(self) -> "LoopEnd":
         return self
@@ -271,8 +279,9 @@ class LoopEnd:
         self.close()
 
 
-def _rebuild_service_end(cmd_w: Any, rep_r: Any, evt_r: Any, ring_name: str | None) -> "ServiceEnd":
-    return ServiceEnd(cmd_w.detach(), rep_r.detach(), evt_r.detach(), ring_name)
+def _rebuild_service_end(cmd_w: Any, rep_r: Any, evt_r: Any, ring_name: str | None,
+                         stats_name: str | None = None) -> "ServiceEnd":
+    return ServiceEnd(cmd_w.detach(), rep_r.detach(), evt_r.detach(), ring_name, stats_name)
 
 
 class ServiceEnd:
@@ -282,20 +291,23 @@ class ServiceEnd:
     ("event", name, wall_time, fields), ("status", d), ("reload",). The latest status is
     also kept in ``last_status`` (with ``status_time``, monotonic)."""
 
-    def __init__(self, cmd_w: int, rep_r: int, evt_r: int, ring_name: str | None = None) -> None:
+    def __init__(self, cmd_w: int, rep_r: int, evt_r: int, ring_name: str | None = None,
+                 stats_name: str | None = None) -> None:
         self._cmd = _Sender(cmd_w, SERVICE_PENDING)
         self._rep = _Receiver(rep_r)
         self._evt = _Receiver(evt_r)
         self.ring_name = ring_name
         self._ring: Any = None
-        self.last_status: dict | None = None
+        self.stats_name = stats_name
+        self._stats: Any = None
+        self.last_status: tuple | dict | None = None
         self.status_time = 0.0
 
     def __reduce__(self) -> tuple:
         from multiprocessing.reduction import DupFd
 
         return _rebuild_service_end, (DupFd(self._cmd.fd), DupFd(self._rep.fd), DupFd(self._evt.fd),
-                                      self.ring_name)
+                                      self.ring_name, self.stats_name)
 
     @property
     def telemetry(self) -> Any:
@@ -305,6 +317,15 @@ class ServiceEnd:
 
             self._ring = Ring.attach(self.ring_name)
         return self._ring
+
+    @property
+    def stats(self) -> Any:
+        """The loop's LoopStats, attached read-only on first use; None if it has none."""
+        if self._stats is None and self.stats_name:
+            from pneuservo.daemon.stats import LoopStats
+
+            self._stats = LoopStats.attach(self.stats_name)
+        return self._stats
 
     @property
     def closed(self) -> bool:
@@ -356,7 +377,7 @@ class ServiceEnd:
             if not isinstance(m, tuple) or not m:
                 self._evt.bad += 1
                 continue
-            if m[0] == "status" and len(m) == 2 and isinstance(m[1], dict):
+            if m[0] == "status" and len(m) == 2 and isinstance(m[1], (tuple, dict)):
                 self.last_status, self.status_time = m[1], time.monotonic()
             elif not ((m[0] == "event" and len(m) == 4) or m == ("reload",)):
                 self._evt.bad += 1
@@ -380,6 +401,7 @@ class ServiceEnd:
         ring, self._ring = self._ring, None
         if ring is not None:
             ring.close()
+        self._stats = None
 
     def __enter__(self) -> "ServiceEnd":
         return self
@@ -388,11 +410,13 @@ class ServiceEnd:
         self.close()
 
 
-def make_channels(telemetry: Any = 1 << 15) -> tuple[LoopEnd, ServiceEnd]:
+def make_channels(telemetry: Any = 1 << 15, period: float | None = None) -> tuple[LoopEnd, ServiceEnd]:
     """The pair of ends, in the loop process, before the service is spawned. ``telemetry``
-    is the ring's capacity [records] or a Config (its telemetry.ring_capacity); the loop
-    pushes into ``LoopEnd.telemetry``. 0 or None: no ring."""
+    is the ring's capacity [records] or a Config (its telemetry.ring_capacity, and its
+    loop.period for the shared LoopStats); the loop pushes into ``LoopEnd.telemetry`` and
+    records into ``LoopEnd.stats``. 0 or None: no ring; no period: no shared stats."""
     capacity = getattr(getattr(telemetry, "telemetry", None), "ring_capacity", telemetry)
+    period = period or getattr(getattr(telemetry, "loop", None), "period", None)
     cmd_r, cmd_w = _pipe()
     rep_r, rep_w = _pipe()
     evt_r, evt_w = _pipe()
@@ -401,6 +425,11 @@ def make_channels(telemetry: Any = 1 << 15) -> tuple[LoopEnd, ServiceEnd]:
         from pneuservo.daemon.telemetry import Ring
 
         ring = Ring.create(int(capacity))
-    loop = LoopEnd(cmd_r, rep_w, evt_w, ring)
-    service = ServiceEnd(cmd_w, rep_r, evt_r, getattr(ring, "name", None))
+    stats = None
+    if period:
+        from pneuservo.daemon.stats import LoopStats
+
+        stats = LoopStats.create(period, shared=True)
+    loop = LoopEnd(cmd_r, rep_w, evt_w, ring, stats)
+    service = ServiceEnd(cmd_w, rep_r, evt_r, getattr(ring, "name", None), getattr(stats, "name", None))
     return loop, service

@@ -13,8 +13,10 @@ One cycle (Timer.wait wakes it on its absolute deadline):
     rig.write(u)         if the drive says active, else rig.safe()
     telemetry push       one record into the shared-memory ring
     commands             at most 4, answered at once (the service validated them)
-    housekeeping         10 Hz status, 10 s stats event, sd_notify, a controlled gc in idle time
-    stats.record()       the phases' times into fixed histograms
+    housekeeping         10 Hz status snapshot (raw numbers: the service builds the block and
+                         reads the percentiles from the shared LoopStats), sd_notify, a
+                         controlled gc in idle time
+    stats.record()       sleep, wake and write latency and the phases' times into fixed histograms
 Signal handlers only set flags, read once per cycle. The stop path (SIGTERM, SIGINT, the
 end of --duration, or an exception) disables the drive, writes the safe output (and one
 last telemetry record of it), closes the rig, stops the service (it drains its queues and
@@ -42,7 +44,7 @@ from hal.drivers import open_link
 from hal.rig import Rig, RigState
 from pneuservo.cli.busargs import apply_bus_arguments
 from pneuservo.config.schema import Config
-from pneuservo.daemon import notify, rt
+from pneuservo.daemon import notify, rt, status
 from pneuservo.daemon.commands import Command, make_command
 from pneuservo.daemon.drive import Drive, DriveState
 from pneuservo.daemon.stats import LoopStats
@@ -52,7 +54,6 @@ from pneuservo.errors import CommandError, RigError
 
 MAX_COMMANDS = 4  # per cycle: a flood of requests costs at most this much of one cycle
 STATUS_PERIOD = 0.1  # s: the status block for `ctl status`
-STATS_PERIOD = 10.0  # s: the loop-stats log event
 NOTIFY_STATUS_PERIOD = 1.0  # s: systemd STATUS= line
 ENABLE_TIMEOUT = 2.0  # s: --enable retries this long while the drive is still initialising
 WATCHDOG_OVERRUN_RATE = 0.01  # overruns per cycle over one watchdog interval: above it, no WATCHDOG=1
@@ -97,7 +98,8 @@ class Loop:
                  duration: float | None) -> None:
         self.cfg, self.rig, self.drive, self.ipc, self.timer, self.flags = cfg, rig, drive, ipc, timer, flags
         self.duration = duration
-        self.stats = LoopStats(timer.period * 1e-9)
+        shared = getattr(ipc, "stats", None)  # in shared memory: the service reads it for the status and logs
+        self.stats = shared if shared is not None else LoopStats(timer.period * 1e-9)
         self.telemetry = ipc.telemetry  # None: the daemon runs without a ring
         self.ready = False
         self.exit_code = 0
@@ -118,7 +120,6 @@ class Loop:
         gc_on = cfg_rt.enabled and cfg_rt.gc != "default"
         gc_budget = round(cfg_rt.gc_budget * 1e9) + getattr(timer.policy, "spin_ns", 0)
         status_every = max(1, round(STATUS_PERIOD / period_s))
-        stats_every = max(1, round(STATS_PERIOD / period_s))
         notify_every = max(1, round(NOTIFY_STATUS_PERIOD / period_s))
         wd_every = max(1, round(self.watchdog / period_s)) if self.watchdog else 0
         wd_overruns = 0
@@ -171,7 +172,7 @@ class Loop:
                     self.exit_code = 1
                     self.ipc.event("service_lost")
                     break
-                self.ipc.status(self._status(out))
+                self.ipc.status(status.snapshot(drive, rig))
                 if flags.reload:
                     flags.reload = False
                     self.ipc.request_reload()  # the service parses and validates, then sends 'reload'
@@ -183,8 +184,6 @@ class Loop:
                 wd_overruns = timer.overruns
                 if healthy:
                     notify.sd_notify("WATCHDOG=1")
-            if n % stats_every == 0:
-                self.ipc.event("loop_stats", **stats.summary())
             if gc_on and n % gc_every == 0:
                 gc_due = True
             if gc_due and timer.remaining() > gc_budget:  # the first cycle with the time to spare
@@ -194,7 +193,7 @@ class Loop:
                 stats.record_gc(clock() - g0)
             c6 = clock()
             stats.record(timer.wake, timer.latency, c1 - c0, c2 - c1, c3 - c2, c4 - c3, c5 - c4, c6 - c5,
-                         timer.overrun, timer.missed - stats.missed)
+                         timer.overrun, timer.missed - stats.missed, timer.sleep_latency)
             if self.duration is not None and t >= self.duration:
                 break
         return self.exit_code
@@ -250,13 +249,6 @@ class Loop:
             return
         self.ipc.event("startup_command", command=cmd.name, result=result)
         self.pending.pop(0)
-
-    def _status(self, out) -> dict:
-        d = self.drive.status()
-        d["loop"] = self.stats.brief()
-        d["rig"] = {"x": self.rig.sample.x, "age": self.rig.sample.age, "state": self.rig.state.value,
-                    "voltage": self.rig.last_voltage, "valve": float(self.rig.last_valve), **self.rig.stats}
-        return d
 
     def _notify_state(self, out) -> None:
         if out.state is not self.last_state:

@@ -9,14 +9,16 @@ may block or allocate, so the loop never has to. One thread, one selector:
   start (another daemon is listening);
 - line-delimited JSON requests (commands.parse_request), validated here: the loop only ever
   sees typed Commands. Replies go back by the client's id; a loop that does not answer
-  within daemon.reply_timeout gets the client a timeout error. 'status' is answered from
-  the loop's latest published status, 'record' and 'reload' here, so replies to pipelined
+  within daemon.reply_timeout gets the client a timeout error. 'status' is built here
+  (pneuservo.daemon.status) from the loop's latest raw snapshot and the percentiles of its
+  shared-memory LoopStats, 'record' and 'reload' here, so replies to pipelined
   requests can come out of order: a client matches them by id;
 - reload (the 'reload' command, SIGHUP to this process, or the loop's forwarded SIGHUP):
   the file is loaded and validated whole; an invalid one is refused with its one-line
   reason and nothing changes, a valid one goes to the loop as Command('reload', {'config'});
 - the telemetry Writer drains the shared-memory ring into .npy recordings;
-- the loop's events are logged through pneuservo.logs.
+- the loop's events are logged through pneuservo.logs, and every STATS_PERIOD the loop's
+  statistics (``loop_stats``), read from the shared LoopStats.
 
 It exits when the loop side closes (EOF on the pipes), after draining the ring into the
 recording and answering what is still pending.
@@ -34,11 +36,13 @@ from typing import Any
 
 from pneuservo.config.schema import Config
 from pneuservo.daemon.commands import Command, RequestError, format_reply, parse_request
+from pneuservo.daemon import status
 from pneuservo.daemon.ipc import LoopEnd, ServiceEnd, ServiceError
 from pneuservo.daemon.server import Client, SocketServer, bind_socket
 from pneuservo.errors import ConfigError
 
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
+STATS_PERIOD = 10.0  # s: the loop_stats log event
 
 
 @dataclasses.dataclass
@@ -70,6 +74,7 @@ class Service(SocketServer):
         self.record_at_start = record
         self.token_file: Path | None = None  # pneuservo.view.token: the browser's command token
         self.token = ""
+        self.stats_at = time.monotonic() + STATS_PERIOD
 
     # --- requests -----------------------------------------------------------------------
 
@@ -142,6 +147,8 @@ class Service(SocketServer):
         if st is None:
             client.send(format_reply(req_id, False, error="status: the loop has not published a status yet"))
             return
+        if isinstance(st, tuple):  # the loop's raw snapshot (a dict: a test's own status)
+            st = status.build(st, self.end.stats)
         extra = {"age": time.monotonic() - self.end.status_time,
                  "service": {"clients": len(self.clients), "pending": len(self.pending),
                              "recording": str(self.writer.path) if self.writer is not None else None,
@@ -240,6 +247,11 @@ class Service(SocketServer):
         else:
             self.log.info(name, **kv)
 
+    def log_stats(self) -> None:
+        stats = self.end.stats
+        if stats is not None and stats.cycles:
+            self.log.info("loop_stats", **stats.summary())
+
     def write_token(self) -> None:
         """The browser view's command token (pneuservo.view.token), new at each start."""
         from pneuservo.view.token import token_path, write_token
@@ -278,6 +290,9 @@ class Service(SocketServer):
                 self.reload_flag = False
                 self.reload(None)
             self.expire(time.monotonic())
+            if time.monotonic() >= self.stats_at:
+                self.stats_at += STATS_PERIOD
+                self.log_stats()
             if self.writer is not None:
                 self.drain()
             if self.end.closed or (self.term_at and time.monotonic() > self.term_at):

@@ -2,7 +2,9 @@
 
 Deadlines are ``t0 + k * period`` (integer nanoseconds), never ``last wake + period``, so
 the loop does not drift whatever the wake-up latency. ``Timer.wait()`` sleeps until the
-next deadline through a sleep policy and records the wake latency (wake - deadline).
+next deadline through a sleep policy and records the wake latency (wake - deadline) and
+the sleep's own return latency (``sleep_latency``: when the sleep returned, against the time
+it was asked to end, before any spin: the figure cyclictest measures).
 
 An overrun is a cycle that cannot run on its slot:
 - the previous cycle's work ran past this deadline (``wait`` is called after it), or
@@ -33,14 +35,20 @@ class RealTime:
             raise ValueError(f"spin must be >= 0 s, got {spin}")
         self.spin_ns = round(spin * 1e9)
         self.now = time.monotonic_ns
+        self.slept = -1  # the last sleep's return latency [ns]; -1: no time was left to sleep
 
     def sleep_until(self, deadline: int) -> int:
         """Return the wake time [ns]; at once if ``deadline`` has passed."""
         now = time.monotonic_ns
-        rest = deadline - self.spin_ns - now()
+        target = deadline - self.spin_ns
+        rest = target - now()
         if rest > 0:
             time.sleep(rest * 1e-9)
-        t = now()
+            t = now()
+            self.slept = t - target
+        else:
+            t = now()
+            self.slept = -1
         while t < deadline:
             t = now()
         return t
@@ -51,6 +59,7 @@ class Simulated:
 
     def __init__(self, start: int = 0) -> None:
         self.t = start
+        self.slept = -1
 
     def now(self) -> int:
         return self.t
@@ -58,6 +67,9 @@ class Simulated:
     def sleep_until(self, deadline: int) -> int:
         if deadline > self.t:
             self.t = deadline
+            self.slept = 0  # simulated sleeps end on time
+        else:
+            self.slept = -1
         return self.t
 
     def advance(self, ns: int) -> None:
@@ -68,11 +80,11 @@ class Timer:
     """Absolute-deadline clock with overrun detection; see the module docstring.
 
     Per cycle, after ``wait()``: ``deadline`` and ``wake`` [ns], ``latency`` = wake - deadline
-    [ns], ``overrun`` (this wait saw one), ``cycle`` (slots since start, skipped ones
+    [ns], ``sleep_latency`` (the policy's ``slept``: -1 if there was no time to sleep), ``overrun`` (this wait saw one), ``cycle`` (slots since start, skipped ones
     included). Totals: ``overruns`` (events), ``missed`` (slots skipped).
     """
 
-    __slots__ = ("period", "policy", "t0", "deadline", "wake", "latency", "overrun", "overruns",
+    __slots__ = ("period", "policy", "t0", "deadline", "wake", "latency", "sleep_latency", "overrun", "overruns",
                  "missed", "cycle", "cycles")
 
     def __init__(self, period: float, policy: RealTime | Simulated) -> None:
@@ -88,6 +100,7 @@ class Timer:
         self.deadline = self.t0
         self.wake = self.t0
         self.latency = 0
+        self.sleep_latency = -1
         self.overrun = False
         self.overruns = 0
         self.missed = 0
@@ -121,6 +134,7 @@ class Timer:
         else:
             self.cycle += 1
         wake = self.policy.sleep_until(nxt)
+        self.sleep_latency = self.policy.slept
         latency = wake - nxt
         if latency > period:  # woke a period late: this cycle runs off-grid, count it now
             overrun = True

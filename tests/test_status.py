@@ -1,0 +1,42 @@
+"""The status block: the loop's raw snapshot, built into the dict by the service's side."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+
+from hal.drivers import open_link
+from hal.rig import Rig
+from pneuservo.config.loader import load
+from pneuservo.daemon import status
+from pneuservo.daemon.drive import Drive
+from pneuservo.daemon.stats import LoopStats
+
+
+@pytest.fixture
+def drive_and_rig():
+    cfg = load()
+    rig = Rig(open_link(cfg, "pc"), cfg.rig)
+    rig.configure()
+    rig.activate()
+    drive = Drive(cfg, cfg.loop.period, rig=rig)
+    for k in range(50):
+        t = k * cfg.loop.period
+        drive.step(t, rig.read(), 0)
+    yield drive, rig
+    rig.close()
+
+
+def test_the_snapshot_is_raw_values_and_the_block_names_every_field(drive_and_rig):
+    drive, rig = drive_and_rig
+    snap = status.snapshot(drive, rig)
+    assert all(not isinstance(v, dict) for v in snap[0] + snap[1])  # no nested structure from the loop
+    stats = LoopStats(0.001)
+    stats.record(0, 5000, 1000, 1000, 1000, 0, 0, 0, False)
+    d = status.build(pickle.loads(pickle.dumps(snap)), stats)
+    assert set(name for name, _ in status.DRIVE) <= set(d)
+    assert set(name for name, _ in status.RIG) | set(rig.stats) <= set(d["rig"])
+    assert d["state"] == drive.state.value and d["rig"]["x"] == rig.sample.x
+    assert d["loop"]["cycles"] == 1 and d["loop"]["wake_max"] == pytest.approx(5e-6)
+    assert repr(drive.status()) == repr({k: d[k] for k, _ in status.DRIVE})  # the same table (nan != nan: repr)
