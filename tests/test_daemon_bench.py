@@ -1,9 +1,11 @@
 """The cross-process bench: `pneuservo sim-plant` and `pneuservo run -i udp_multicast` in one
 private network namespace. The daemon is commanded with `pneuservo ctl`, then killed with
-SIGKILL, and the emulated DSP's own watchdog must put its outputs safe."""
+SIGKILL, and the emulated DSP's own watchdog must put its outputs safe, one watchdog time-out
+after the kill (measured on CLOCK_MONOTONIC by the DSP's event log, from the moment of the kill)."""
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import time
@@ -25,7 +27,9 @@ def start(ns, d, *argv: str) -> subprocess.Popen:
 def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
     # the plant under SCHED_FIFO too (below the loop's 80): on a loaded 2-core machine a
     # SCHED_OTHER plant bunches its frames past the 10 ms sensor time-out
-    dsp = start(netns, rundir, "sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70")
+    events = rundir / "dsp-events.jsonl"
+    dsp = start(netns, rundir, "sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70",
+                "--events", str(events))
     # Overrun supervision is the supervisor's tests' business; here a burst of them (a shared CI
     # machine stalls its vCPUs for ms at a time, SCHED_FIFO or not) must not stop the transport check.
     run = start(netns, rundir, "run", "-i", "udp_multicast", "-c", netns.group, "--socket",
@@ -44,10 +48,10 @@ def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
         assert ctl(rundir, "trajectory", "sine:amplitude=0.03,frequency=1")["ok"]
         time.sleep(0.3)  # in motion
     finally:
+        t_kill = time.monotonic()  # the same clock as the DSP's events (one machine, CLOCK_MONOTONIC)
         run.send_signal(signal.SIGKILL)
     run.communicate(timeout=20)
     assert run.returncode == -signal.SIGKILL
-    t_kill = time.monotonic()
     time.sleep(max(0.5, 3 * RIG.watchdog_timeout))
     dsp.send_signal(signal.SIGTERM)
     rc, out, err = finish(dsp)
@@ -56,4 +60,8 @@ def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
     # the DSP's watchdog, not the dead PC, made the outputs safe
     assert summary["watchdog_trips"] == 1
     assert summary["voltage"] == 0.0 and summary["valve"] == summary["safe_valve"] == RIG.valve.safe
-    assert time.monotonic() - t_kill < 30
+    log = [json.loads(line) for line in events.read_text().splitlines()]
+    safe = [e["t"] - t_kill for e in log if e["event"] == "state SAFE" and e["t"] > t_kill - 1.0]
+    # The last command left at most a period before the kill, so the watchdog trips one time-out
+    # after it; the margin is the DSP's own scheduling (SCHED_FIFO) on a loaded machine.
+    assert len(safe) == 1 and RIG.watchdog_timeout - 0.005 <= safe[0] <= RIG.watchdog_timeout + 0.025, safe

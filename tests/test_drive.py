@@ -3,7 +3,8 @@
 Each cycle is the loop's: s = rig.read(); out = drive.step(t, s, overruns);
 rig.write(out.u) if out.active else rig.safe(). Faults are provoked through the DSP's
 injections, broken doubles (a NaN controller, a link that drops heartbeats) or by the loop
-misbehaving on purpose (not writing, overrunning).
+misbehaving on purpose (not writing, overrunning). Fault times are measured from the tick
+the DSP recorded for its injection (``Bench.since``), never from the cycle that saw the fault.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class Bench:
         self.k = 0
         self.overruns = 0
         self.writing = True
+        self.t_inject = math.nan  # [s] the DSP's tick of the last injection (or of the loop's misdeed)
         self.log: list[tuple[float, float, float, float, DriveState]] = []
 
     @property
@@ -83,6 +85,24 @@ class Bench:
 
     def inject(self, kind: InjectKind, magnitude: float = 0.0, duration: float = 0.0) -> None:
         self.link.send(Inject(kind, magnitude, duration))
+        self.t_inject = next(tick for tick, what in reversed(self.dsp.events)
+                             if what == "inject " + kind.name.lower()) * self.dt
+
+    # Times on the DSP's clock: the cycle at drive time t reads (and writes in) DSP period t + dt.
+
+    def since(self, code: FaultCode) -> float:
+        """Seconds from the injection to the first record of ``code`` after it."""
+        return next(r.t + self.dt for r in self.drive.faults
+                    if r.code is code and r.t + self.dt > self.t_inject) - self.t_inject
+
+    def safe_after(self) -> tuple[float, float]:
+        """Seconds from the injection to the first safe output the loop wrote, and to the DSP's
+        outputs safe (its state no longer ACTIVE)."""
+        written = next(row[0] + self.dt for row in self.log if row[0] + self.dt > self.t_inject and
+                       row[3] == 0.0 and row[4] is not S.ENABLED and row[4] is not S.QUICK_STOP)
+        dsp = next(tick for tick, what in self.dsp.events
+                   if tick * self.dt > self.t_inject and what in ("state SAFE", "state FAULT", "state BOOT"))
+        return written - self.t_inject, dsp * self.dt - self.t_inject
 
     def enabled(self, settle: int = 300) -> "Bench":
         self.run(50)
@@ -254,13 +274,16 @@ def test_sensor_silence_then_recovery_through_reset(bench):
     b.inject(InjectKind.SILENCE, duration=0.1)
     out = b.run(200, until=lambda o: o.state is S.FAULT)
     assert out.fault == F.SENSOR_STALE and not out.active
-    t_fault = b.t
+    timeout = b.cfg.safety.sensor_timeout
+    assert timeout < b.since(F.SENSOR_STALE) <= timeout + b.dt  # the first cycle the age exceeds it
     b.run(15)
     with pytest.raises(CommandError, match="^reset-fault: the cause persists: sensor stale"):
         b.cmd("reset-fault")
     b.run(150)
     assert b.codes()[:2] == [F.SENSOR_STALE, F.RIG_ERROR]  # the drive trips before the rig times out
-    assert b.drive.faults[0].t < b.drive.faults[1].t <= t_fault + 0.011
+    assert b.since(F.SENSOR_STALE) < b.since(F.RIG_ERROR) <= b.cfg.rig.sensor_timeout + b.dt
+    written, dsp_safe = b.safe_after()
+    assert written == dsp_safe == b.since(F.SENSOR_STALE)  # the DSP takes a safe request as it arrives
     b.cmd("reset-fault")
     assert b.drive.state is S.DISABLED
     assert b.rig.state is RigState.INACTIVE  # it went inactive on its own time-out
@@ -274,7 +297,9 @@ def test_stuck_sensor(bench):
     b.inject(InjectKind.STUCK)
     out = b.run(1000, until=lambda o: o.state is S.FAULT)
     assert out.fault == F.SENSOR_STUCK
-    assert b.drive.faults[-1].t - b.log[-1][0] <= 0.001 and b.drive.faults[-1].value >= 0.5
+    stuck = b.cfg.safety.stuck_time
+    # the reading may have rested on its last value a few periods before the injection froze it
+    assert stuck - 0.02 <= b.since(F.SENSOR_STUCK) <= stuck + b.dt and b.drive.faults[-1].value >= stuck
 
 
 def test_out_of_range_reading_latches_on_both_sides_and_resets(bench):
@@ -282,9 +307,12 @@ def test_out_of_range_reading_latches_on_both_sides_and_resets(bench):
     b.inject(InjectKind.RANGE, duration=0.02)
     out = b.run(100, until=lambda o: o.state is S.FAULT)
     assert out.fault == F.SENSOR_RANGE and not out.active
+    assert b.since(F.SENSOR_RANGE) == pytest.approx(b.dt)  # the first frame that carries it
+    assert b.safe_after() == pytest.approx((b.dt, b.dt))  # the DSP went safe on its own in that period
     b.run(100)
     assert b.dsp.state == DspState.FAULT  # the DSP latched it too
     assert F.DSP_SENSOR_FAULT in b.codes()
+    assert b.since(F.DSP_SENSOR_FAULT) == pytest.approx(0.02 + b.dt)  # the reading is back, the DSP latched
     b.cmd("reset-fault")  # the reading is back in range; this also resets the DSP
     b.run(1)
     assert b.dsp.state == DspState.SAFE
@@ -301,6 +329,8 @@ def test_force_step_past_the_following_error_limit(bench):
     out = b.run(1000, until=lambda o: o.state is S.FAULT)
     rec = b.drive.faults[-1]
     assert out.fault == F.FOLLOWING_ERROR and rec.level is FaultLevel.DISABLE
+    # at least the 50 ms filter, and the error must first build up (measured: 0.1-0.2 s)
+    assert 0.05 <= b.since(F.FOLLOWING_ERROR) <= 0.5
     assert rec.value > 0.005  # x_ref - x: pushed toward chamber 1
     assert b.drive.gen.ref.x - b.rig.sample.x > 0.005
 
@@ -321,6 +351,7 @@ def test_pressure_limit(bench):
     b.inject(InjectKind.STEP, magnitude=-40.0)  # held by about 0.5 bar more in chamber 1
     out = b.run(1000, until=lambda o: o.state is S.FAULT)
     assert out.fault == F.PRESSURE and b.drive.faults[-1].value > 1.3e5
+    assert 0.0 < b.since(F.PRESSURE) <= 0.5  # the load must first raise the pressure
 
 
 class NoHeartbeatLink(InprocLink):
@@ -341,9 +372,11 @@ def test_dsp_heartbeat_timeout(bench):
 def test_loop_stall_trips_the_dsp_watchdog(bench):
     b = bench().enabled()
     b.writing = False  # the loop stops writing but keeps reading
+    b.t_inject = b.dsp.t  # the DSP heard the last command in this period
     out = b.run(200, until=lambda o: o.state is S.FAULT)
     assert out.fault == F.DSP_WATCHDOG
     assert b.dsp.watchdog_trips == 1
+    assert b.since(F.DSP_WATCHDOG) == pytest.approx(b.cfg.rig.watchdog_timeout)
 
 
 def test_overrun_storm_quick_stops(bench):
@@ -471,3 +504,55 @@ def test_fault_history_and_the_faults_command(bench):
     assert b.drive.fault_count == 3
     st = b.cmd("status")
     assert st["state"] == "disabled" and st["controller"] == "mdsc"
+
+
+# -- the DSP's own switches and links, timed from the injection -------------------------------
+
+def test_overpressure_trips_both_the_pc_limit_and_the_dsp_switch_at_once(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.OVERPRESSURE, 1.1 * b.cfg.rig.overpressure, duration=0.01)
+    out = b.run(100, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.PRESSURE and not out.active
+    assert b.since(F.PRESSURE) == b.since(F.DSP_OVERPRESSURE) == pytest.approx(b.dt)  # the first frame
+    assert b.safe_after() == pytest.approx((b.dt, b.dt))  # the DSP's switch put its outputs safe in that period
+    b.run(150)
+    assert b.dsp.state == DspState.FAULT and F.DSP_FAULT in b.codes()
+    assert b.since(F.DSP_FAULT) <= b.cfg.rig.status_period + b.dt  # the next DspStatus
+    with pytest.raises(CommandError, match="^enable: "):
+        b.cmd("enable")
+    b.cmd("reset-fault")
+    b.run(150)
+    b.cmd("enable")
+    b.run(50)
+    assert b.drive.state is S.ENABLED and b.dsp.state == DspState.ACTIVE
+
+
+def test_end_stop_switch_quick_stops(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.END_STOP, duration=0.005)
+    b.run(1000, until=lambda o: o.state is S.DISABLED)
+    assert b.since(F.DSP_END_STOP) == pytest.approx(b.dt) and b.drive.faults[0].level is FaultLevel.STOP
+    assert S.QUICK_STOP in [row[4] for row in b.log]
+    written, dsp_safe = b.safe_after()
+    assert b.dt <= written <= 1.0 and dsp_safe == pytest.approx(written)  # after the quick stop
+
+
+def test_dead_heartbeat_task_from_the_injection(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.HEARTBEAT, duration=1.0)
+    out = b.run(1000, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.DSP_HEARTBEAT
+    timeout = b.cfg.safety.heartbeat_timeout
+    # the last heartbeat came up to one status period before the injection
+    assert timeout - b.cfg.rig.status_period < b.since(F.DSP_HEARTBEAT) <= timeout + b.dt
+
+
+def test_lost_commands_trip_the_dsp_watchdog_from_the_injection(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.COMMAND_LOSS, 1.0, duration=0.2)
+    out = b.run(200, until=lambda o: o.state is S.FAULT)
+    assert out.fault == F.DSP_WATCHDOG
+    wd = b.cfg.rig.watchdog_timeout
+    # the last command was heard in the period before: the watchdog trips wd after it, in the
+    # period whose frame carries it
+    assert b.since(F.DSP_WATCHDOG) == pytest.approx(wd) and b.safe_after()[1] == pytest.approx(wd)

@@ -1,4 +1,5 @@
-"""The systemd units: the keys the daemon relies on, and `systemd-analyze verify` where installed."""
+"""The systemd units: the keys the daemon relies on, and `systemd-analyze verify` (a test dependency:
+Debian's systemd package, which .ci/run installs; without it the verify test fails)."""
 
 from __future__ import annotations
 
@@ -109,9 +110,7 @@ def test_systemd_analyze_verify_is_clean(tmp_path):
     not exist on this machine (the venv, /sbin/modprobe in a container) are pointed at real
     executables in the copies, since verify checks that every Exec command is executable."""
     analyze = shutil.which("systemd-analyze")
-    if analyze is None:  # the key checks above still ran; say so rather than skip silently
-        print("systemd-analyze not installed: unit files checked by parsing only")
-        return
+    assert analyze is not None, "systemd-analyze is not installed (Debian's systemd package; .ci/run installs it)"
     pneuservo = shutil.which("pneuservo") or str(Path(sys.executable).with_name("pneuservo"))
     assert os.access(pneuservo, os.X_OK), "the pneuservo entry point is not installed"
     for name in UNITS + ("vcan-bench.service",):
