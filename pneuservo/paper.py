@@ -112,6 +112,31 @@ def seed_jobs(seeds=SEEDS) -> list[Job]:
     return out
 
 
+FINE_PERIOD = 5e-5  # s: 20 kHz, where the discrete law is within 1 % of the continuous one
+DT_CASES = ("sine 1.6 Hz", "sine 5 Hz")
+
+
+def dt_jobs() -> list[Job]:
+    """DSC on the linear plant, ideal feedback, the Fig. 3 sines at 1 kHz and 20 kHz, plain and with
+    the ``lead`` delay compensation (control.md section 3: the discretisation check)."""
+    fig = next(f for f in FIGURES if f.key == "fig3")
+    out = []
+    for case in fig.cases:
+        for period in (None, FINE_PERIOD):
+            for lead in (False, True):
+                over = (("controller.dsc.lead", lead),) + ((("loop.period", period),) if period else ())
+                s = Scenario(controller="dsc", plant="linear", feedback="ideal", trajectory=case.trajectory,
+                             duration=case.duration, overrides=over)
+                out.append(Job("dt", case, s))
+    return out
+
+
+def dt_key(job: Job) -> tuple[str, bool, bool]:
+    """(case, at 20 kHz, lead) of a dt_jobs() run."""
+    over = dict(job.scenario.overrides)
+    return job.case.label, "loop.period" in over, bool(over["controller.dsc.lead"])
+
+
 @dataclass(frozen=True)
 class Claim:
     """A claim of the issue: a measured value against a bound (value <= bound, or >= when 'at_least')."""
@@ -126,8 +151,10 @@ class Claim:
         return self.value >= self.bound if self.at_least else self.value <= self.bound
 
 
-def claims(table: dict[tuple[str, str, str, str, str], dict]) -> list[Claim]:
-    """The control-core issue's floors, from metrics keyed (figure, case, controller, plant, feedback)."""
+def claims(table: dict[tuple[str, str, str, str, str], dict],
+           dt_table: dict[tuple[str, bool, bool], dict] | None = None) -> list[Claim]:
+    """The control-core issue's floors, from metrics keyed (figure, case, controller, plant, feedback),
+    and the discretisation check from dt_jobs()'s metrics keyed by dt_key()."""
 
     def m(fig, case, ctrl, plant="linear", fb="ideal"):
         return table[(fig, case, ctrl, plant, fb)]
@@ -159,4 +186,8 @@ def claims(table: dict[tuple[str, str, str, str, str], dict]) -> list[Claim]:
         Claim("nonlinear, estimated, 1 Hz sine: PID / MDSC RMS error",
               pid_sine["rms_error"] / sine["rms_error"], 1.0, True),
     ]
+    for label in DT_CASES if dt_table else ():
+        ratio = dt_table[(label, False, False)]["rms_error"] / dt_table[(label, True, False)]["rms_error"]
+        # Within +-30 %: |ratio - 1| <= 0.3, the claim's one-sided form.
+        out.append(Claim(f"linear, DSC, 10 cm {label}: |RMS at 1 kHz / RMS at 20 kHz - 1|", abs(ratio - 1.0), 0.3))
     return out

@@ -12,6 +12,7 @@ from typing import Callable
 
 import pytest
 
+from pneuservo import config, metrics, sim
 from pneuservo.control.base import Controller, OutputLimits, Reference
 from pneuservo.control.dsc import DSC, DSCGains, filter_step
 from pneuservo.model import Coefficients, Physical
@@ -65,24 +66,53 @@ def dsc() -> DSC:
 def test_sine_1p6hz_rms_error_below_1mm():
     errors, us = closed_loop(dsc(), sine(1.6))
     assert rms_second_half(errors) <= 1e-3
-    assert rms_second_half(errors) < 0.1e-3  # measured 0.016 mm
+    assert rms_second_half(errors) < 0.3e-3  # measured 0.153 mm (0.016 mm with the former lead)
     assert all(math.isfinite(u) for u in us)
 
 
 def test_sine_5hz_rms_error_below_3mm():
     errors, _ = closed_loop(dsc(), sine(5.0))
     assert rms_second_half(errors) <= 3e-3
-    assert rms_second_half(errors) < 1e-3  # measured 0.45 mm
+    assert rms_second_half(errors) < 2.5e-3  # measured 1.67 mm (0.45 mm with the former lead)
 
 
 # --- the law ------------------------------------------------------------------------------
 
-def test_filter_is_the_exact_exponential_discretisation():
+def test_filter_derivative_is_the_rate_its_state_moves_at():
+    """Forward Euler: the derivative fed forward at k is (xf[k+1] - xf[k]) / dt (control.md section 3)."""
+    xf, tau, a = 0.0, 0.002, 1.0
+    for k in range(1, 6):
+        nxt, xf_dot = filter_step(xf, a, a, tau, DT)
+        after, _ = filter_step(nxt, a, a, tau, DT)
+        assert nxt == pytest.approx(1 - (1 - DT / tau) ** k, rel=1e-12)
+        assert xf_dot == pytest.approx((after - nxt) / DT, rel=1e-12)
+        xf = nxt
+
+
+def test_lead_option_is_the_exact_update_with_the_instantaneous_slope():
     xf, tau = 0.0, 0.002
     for k in range(1, 6):
-        xf, xf_dot = filter_step(xf, 1.0, 1.0, tau, DT)
+        xf, xf_dot = filter_step(xf, 1.0, 1.0, tau, DT, lead=True)
         assert xf == pytest.approx(1 - math.exp(-k * DT / tau), rel=1e-12)
         assert xf_dot == pytest.approx((1.0 - xf) / tau, rel=1e-12)
+    # The slope leads the state's real rate over the period by (dt/tau)/(1 - e^(-dt/tau)).
+    nxt, _ = filter_step(xf, 1.0, 1.0, tau, DT, lead=True)
+    assert xf_dot / ((nxt - xf) / DT) == pytest.approx((DT / tau) / -math.expm1(-DT / tau), rel=1e-9)
+
+
+def test_the_discrete_law_converges_to_the_continuous_one():
+    """At 1 kHz the plain law's RMS is within 30 % of the same law at 20 kHz; the lead's is not."""
+    cfg = config.load("configs/paper.yaml")
+
+    def rms(dt, lead):
+        c = sim.replace_path(sim.replace_path(cfg, "loop.period", dt), "controller.dsc.lead", lead)
+        d = sim.run(c, sim.Scenario(controller="dsc", plant="linear", feedback="ideal",
+                                    trajectory="sine:amplitude=0.1,frequency=1.6", duration=1.0)).data
+        return metrics.compute(d["t"], d["x_ref"], d["x_true"], d["u"]).rms_error
+
+    fine = rms(5e-5, False)
+    assert 0.7 <= rms(1e-3, False) / fine <= 1.3
+    assert rms(1e-3, True) / fine < 0.7
 
 
 def test_one_step_matches_eq_27_by_hand():
@@ -108,9 +138,9 @@ def test_one_step_matches_eq_27_by_hand():
     sig = ctrl.signals()
     assert sig["S1"] == pytest.approx(x1[0] - r1.x, abs=1e-15)
     assert sig["S2"] == pytest.approx(S2) and sig["S3"] == pytest.approx(S3)
-    # The next sample advances x2d over dt with a2 held: the exponential step.
+    # The next sample advances x2d by dt times the derivative fed forward now (forward Euler).
     ctrl.update(DT, DT, *x1, r1)
-    assert ctrl.x2d == pytest.approx(a2 + (a2_0 - a2) * math.exp(-DT / g.tau2), rel=1e-12)
+    assert ctrl.x2d == pytest.approx(a2_0 + DT * x2d_dot, rel=1e-12)
 
 
 def test_bumpless_enable_at_a_steady_velocity():

@@ -88,7 +88,9 @@ class DSCBatch(_Limits):
         self.B_A = np.array([c.B / c.A for c in coeffs])
         self.beta0 = np.array([c.A / c.K1 for c in coeffs])  # 1/lambda
         self.dt = dt
-        # dsc.filter_step's exp(-dt / tau), with the period fixed.
+        # dsc.filter_step with the period fixed: forward Euler, or the exact update exp(-dt/tau)
+        # where a column has the ``lead`` option.
+        self.lead = stack(gains, "lead").astype(bool)
         self.f2 = np.array([math.exp(-dt / g.tau2) for g in gains])
         self.f3 = np.array([math.exp(-dt / g.tau3) for g in gains])
 
@@ -102,15 +104,18 @@ class DSCBatch(_Limits):
         self.x2d_dot = self.x3d_dot = np.zeros_like(x1)
         self.u = self.clamp(np.zeros_like(x1))
 
+    def _filter(self, xf: Array, a_prev: Array, tau: Array, f: Array) -> Array:
+        return np.where(self.lead, a_prev + (xf - a_prev) * f, xf + self.dt * (a_prev - xf) / tau)
+
     def surfaces(self, x1: Array, x2: Array, x3: Array, xr: Array, vr: Array) -> None:
         self.S1 = x1 - xr  # eq 21
         a2 = -self.k1 * self.S1 + vr  # eq 22
-        self.x2d = self.a2 + (self.x2d - self.a2) * self.f2  # eq 23, a2 of the last sample held
+        self.x2d = self._filter(self.x2d, self.a2, self.tau2, self.f2)  # eq 23, a2 of the last sample held
         self.x2d_dot = (a2 - self.x2d) / self.tau2
         self.a2 = a2
         self.S2 = x2 - self.x2d  # eq 24
         a3 = -self.k2 * self.S2 + self.x2d_dot  # eq 25
-        self.x3d = self.a3 + (self.x3d - self.a3) * self.f3  # eq 26
+        self.x3d = self._filter(self.x3d, self.a3, self.tau3, self.f3)  # eq 26
         self.x3d_dot = (a3 - self.x3d) / self.tau3
         self.a3 = a3
         self.S3 = x3 - self.x3d

@@ -4,12 +4,25 @@
     S2 = x2 - x2d              a3 = -k2 S2 + x2d'        tau3 x3d' + x3d = a3
     S3 = x3 - x3d              u  = (1/lambda)(-k3 S3 + (C/A) x2 + (B/A) x3 + x3d')
 
-Filter discretisation: the exact (zero-order-hold) exponential discretisation of the
-first-order filter. At sample k the filter first advances over the period dt just ended,
-with the previous input held: x2d_k = a2_{k-1} + (x2d_{k-1} - a2_{k-1}) exp(-dt/tau2); the
-derivative fed forward is then the continuous one at that instant, x2d' = (a2_k - x2d_k)/tau2
-(control.md). This is exact for any dt/tau, so it stays well behaved at tau = 2 dt where a
-forward-Euler filter would ring, and it uses the period actually elapsed.
+Filter discretisation (control.md section 3): forward Euler, and the derivative fed forward
+is exactly the rate at which the filter's state moves:
+
+    x2d[k+1] = x2d[k] + dt x2d'[k],    x2d'[k] = (a2[k] - x2d[k]) / tau2
+
+so the discrete law converges to the continuous one as dt -> 0. At tau = 2 dt (the smallest
+the config admits) the filter's pole is 1 - dt/tau = 0.5: real, no ringing. Measured by
+``pneuservo paper`` on the linear plant, 10 cm sine, ideal feedback: 1 kHz against the same
+law at 20 kHz, 0.153 / 0.134 mm RMS at 1.6 Hz (x1.15) and 1.67 / 1.52 mm at 5 Hz (x1.10).
+The exact zero-order-hold update with its rate over the period, (x2d[k+1] - x2d[k])/dt,
+is as honest but lags more at tau = 2 dt (x1.40 and x1.36: outside control.md's 30 %).
+
+``DSCGains.lead = True`` is the former discretisation, an explicit delay compensation, off
+by default: the exact update x2d[k+1] = a2[k] + (x2d[k] - a2[k]) e^(-dt/tau2) next to the
+instantaneous slope (a2 - x2d)/tau2, which feeds forward (dt/tau)/(1 - e^(-dt/tau)) times
+the state's real rate (1.27 at tau = 2 dt). That lead is what made DSC at 1 kHz beat the
+continuous law it implements (0.016 against 0.127 mm at 1.6 Hz); `pneuservo paper` reports
+it beside the plain law. The state at sample k was advanced over the period just ended with
+the input then held, so ``dt`` is the period actually elapsed.
 """
 
 from __future__ import annotations
@@ -35,11 +48,22 @@ class DSCGains:
     k3: float = spec(100.0, gt=0, unit="1/s", doc="acceleration surface gain")
     tau2: float = spec(0.002, gt=0, unit="s", doc="filter of the virtual velocity x2d")
     tau3: float = spec(0.002, gt=0, unit="s", doc="filter of the virtual acceleration x3d")
+    lead: bool = spec(False, doc="feed forward the instantaneous filter slope (a - xf)/tau instead of the "
+                                 "state's rate over the period: a delay compensation of (dt/tau)/(1 - e^(-dt/tau))")
 
 
-def filter_step(xf: float, a_prev: float, a: float, tau: float, dt: float) -> tuple[float, float]:
-    """One sample of tau xf' + xf = a: returns (xf now, xf' now), a_prev held over dt."""
-    xf = a_prev + (xf - a_prev) * math.exp(-dt / tau)
+def filter_step(xf: float, a_prev: float, a: float, tau: float, dt: float,
+                lead: bool = False) -> tuple[float, float]:
+    """One sample of tau xf' + xf = a: returns (xf now, xf' now), a_prev held over the dt just ended.
+
+    Forward Euler: xf moves by dt xf' with the slope of the last sample, and xf' = (a - xf)/tau
+    is the rate at which it moves next. ``lead``: the exact exponential update next to that
+    slope, a delay compensation (the module docstring).
+    """
+    if lead:
+        xf = a_prev + (xf - a_prev) * math.exp(-dt / tau)
+    else:
+        xf = xf + dt * (a_prev - xf) / tau
     return xf, (a - xf) / tau
 
 
@@ -71,14 +95,14 @@ class DSC(Controller):
 
     def step_S2(self, x2: float, a2: float, dt: float) -> float:
         """Filter a2 into x2d (eq 23), S2 = x2 - x2d (eq 24); returns a3 = -k2 S2 + x2d' (eq 25)."""
-        self.x2d, self.x2d_dot = filter_step(self.x2d, self.a2, a2, self.gains.tau2, dt)
+        self.x2d, self.x2d_dot = filter_step(self.x2d, self.a2, a2, self.gains.tau2, dt, self.gains.lead)
         self.a2 = a2
         self.S2 = x2 - self.x2d
         return -self.gains.k2 * self.S2 + self.x2d_dot
 
     def step_S3(self, x3: float, a3: float, dt: float) -> None:
         """Filter a3 into x3d (eq 26) and S3 = x3 - x3d."""
-        self.x3d, self.x3d_dot = filter_step(self.x3d, self.a3, a3, self.gains.tau3, dt)
+        self.x3d, self.x3d_dot = filter_step(self.x3d, self.a3, a3, self.gains.tau3, dt, self.gains.lead)
         self.a3 = a3
         self.S3 = x3 - self.x3d
 

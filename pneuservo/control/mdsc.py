@@ -52,8 +52,17 @@ class MDSCGains(DSCGains):
     rest. th2^ and th3^ do not adapt by default: on a sine they trade against beta^ and
     made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
     D^ sat(S3/eps) adds up to D_max/eps to k3 near S3 = 0: keep (k3 + D_max/eps) dt below
-    1 (here 0.85 at 1 kHz), or the S3 loop overshoots within one period.
+    1 (here 0.9 at 1 kHz), or the S3 loop overshoots within one period.
+
+    k3 = 150 /s (DSC keeps 100): retuned with the honest filter discretisation (control.md
+    section 3), which removed the accidental lead the gains above were tuned against. With
+    k3 = 100 the nonlinear 50 mm step (estimated states, seeds 0-7) overshot 2.87 % worst
+    (the paper's claim is 2 %) and settled within 0.1 mm on 7 of 8 seeds (worst 0.132 mm);
+    with 150: overshoot 1.21 % worst, steady-state error 0.055 mm worst, 1 Hz 50 mm sine
+    0.174 mm RMS worst, and the linear claims hold (`pneuservo paper`).
     """
+
+    k3: float = spec(150.0, gt=0, unit="1/s", doc="acceleration surface gain")
 
     gamma_theta: tuple[float, float, float] = spec((4e6, 0.0, 0.0), ge=0, doc="adaptation gains g_1..g_3")
     eta_theta: tuple[float, float, float] = spec((2e-6, 0.0, 0.0), ge=0, doc="leakage toward th0")
