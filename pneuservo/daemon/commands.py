@@ -78,6 +78,7 @@ class ControllerArgs:
 class GainsArgs:
     kind: ControllerKind = spec()
     values: dict = spec(doc="{name: value}, merged over the current gains of that kind")
+    force: bool = spec(False, doc="apply gains that break the checkable stability conditions (logged)")
 
 
 @dataclass(frozen=True)

@@ -127,15 +127,18 @@ class Drive:
     def _step(self, t: float, s: Any, overruns: int) -> DriveOutput:
         self.t = t
         dt = self.dt
+        sup = self.supervisor
         good = s.fresh and s.valid
-        if good:
-            self.x = s.x
         if self.state is DriveState.INIT:
             if not good:
                 return self._output(False)
             self.state = DriveState.DISABLED
             self.estimator.reset(s.x, 0.0)
+            sup.jump.restart()
             self._hb_t = t
+        good = good and sup.plausible(t, s.x)  # an implausible jump is not taken (FaultCode 106)
+        if good:
+            self.x = s.x
         self.x1, self.x2, self.x3 = self.estimator.update(dt, s.x if good else math.nan, self.u, s.p1, s.p2)
         active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
         u_raw = 0.0
@@ -148,8 +151,8 @@ class Drive:
         else:
             x_ref = self.x
         hb_age, dsp_fault = self._dsp(t)
-        sup = self.supervisor
-        rec = sup.check(t, s, x_ref, self.x1, self.x2, self.x3, u_raw, overruns, active, hb_age, dsp_fault)
+        v_ref = self.gen.ref.v if active else 0.0
+        rec = sup.check(t, s, x_ref, self.x1, self.x2, self.x3, u_raw, overruns, active, hb_age, dsp_fault, v_ref)
         if rec is not None:
             self._react(t, rec)
         if active and u_raw != u_raw and self.state is not DriveState.FAULT:  # NaN while the edge was used up
@@ -252,10 +255,14 @@ class Drive:
         blocking = self.supervisor.blocking(BLOCKS_ENABLE)
         if blocking:
             raise CommandError(f"{name}: refused while {blocking[0].message}")
+        x = self.x
+        lo, hi = self.cfg.safety.x_min, self.cfg.safety.x_max
+        if not lo <= x <= hi:  # the end-position check fires on its rising edge while enabled
+            raise CommandError(f"{name}: refused: the piston at {x:.6g} m is outside the software end "
+                               f"positions [{lo:.6g}, {hi:.6g}] m (safety.x_min, safety.x_max); move it inside first")
         rig = self.rig
         if rig is not None and rig.state is RigState.INACTIVE:
             rig.activate()  # the rig dropped to inactive on its own sensor time-out: re-arm it
-        x = self.x
         self.x0 = x
         self.estimator.reset(x, 0.0)
         self.x1, self.x2, self.x3 = x, 0.0, 0.0
@@ -288,6 +295,10 @@ class Drive:
         if self.rig is not None:
             self.rig.reset_fault()  # the DSP's latched fault; its flags clear in its next frames
         self.latched = None
+        x = self.rig.sample.x if self.rig is not None and self.rig.sample is not None else self.x
+        if math.isfinite(x) and FaultCode.POSITION_JUMP in self.supervisor.active:
+            self.x = x  # the operator believes the reading that jumped: it is the position now
+        self.supervisor.jump.restart(self.x, t)
         if math.isfinite(self.x):
             self.estimator.reset(self.x, 0.0)  # an estimator gone non-finite starts afresh
             self.state = DriveState.DISABLED
@@ -389,7 +400,8 @@ class Drive:
         return status.drive_dict(self)  # the fields: pneuservo.daemon.status.DRIVE
 
     def signals(self) -> dict[str, float]:
-        sig = {"x": self.x, "x_ref": self.out.x_ref, "u": self.u, "u_raw": self.u_raw, "x0": self.x0}
+        sig = {"x": self.x, "x_ref": self.out.x_ref, "u": self.u, "u_raw": self.u_raw, "x0": self.x0,
+               "position_rejected": float(self.supervisor.rejected)}
         sig.update({f"ctrl.{k}": float(v) for k, v in self.controller.signals().items()})
         sig.update({f"est.{k}": float(v) for k, v in self.estimator.signals().items()})
         return sig

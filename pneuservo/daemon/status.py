@@ -31,6 +31,7 @@ DRIVE: tuple[tuple[str, Callable[[Any], Any]], ...] = (
     ("x2", lambda d: d.x2),
     ("x3", lambda d: d.x3),
     ("motion_done", lambda d: d.out.motion_done),
+    ("position_rejected", lambda d: d.supervisor.jump.rejected),
 )
 
 RIG: tuple[tuple[str, Callable[[Any], Any]], ...] = (

@@ -22,6 +22,7 @@ from typing import Literal
 from hal.messages import Status
 from pneuservo.config.typed import Invalid, spec
 from pneuservo.control.base import OutputLimits
+from pneuservo.daemon.plausibility import JumpFilter, OscillationDetector, StuckDetector
 
 HISTORY = 256  # fault records kept; older ones are dropped
 
@@ -34,6 +35,7 @@ class FaultCode(enum.IntEnum):
     SENSOR_RANGE = 102  # value: the position reading [m] (non-finite or outside the rig's range)
     SENSOR_STUCK = 103  # value: seconds the reading has not changed
     PRESSURE = 104  # value: the higher chamber pressure [Pa abs]
+    POSITION_JUMP = 106  # value: the rejected reading's distance from the last one believed [m]
     DSP_HEARTBEAT = 201  # value: heartbeat age [s]
     DSP_WATCHDOG = 202
     DSP_SENSOR_FAULT = 203
@@ -49,6 +51,7 @@ class FaultCode(enum.IntEnum):
     OVERRUN_RATE = 402  # value: overruns in the window
     RIG_ERROR = 403  # external: the loop caught a RigError
     INTERNAL = 404  # external: an exception in the drive's update
+    OSCILLATION = 405  # value: the tracking error x_ref - x [m]
     # aliases (same codes) under the names pneuservo.daemon.loop looks up
     SENSOR_TIMEOUT = 403
     NAN_GUARD = 401
@@ -102,9 +105,23 @@ class SafetyConfig:
     sensor_timeout: float = spec(0.01, gt=0, le=10, unit="s", doc="largest sample age")
     heartbeat_timeout: float = spec(0.35, gt=0, le=60, unit="s", doc="largest age of the DSP's heartbeat")
     p_max: float = spec(7.5e5, gt=0, unit="Pa abs", doc="largest chamber pressure")
-    stuck_time: float = spec(0.5, ge=0, unit="s",
+    stuck_time: float = spec(0.5, ge=0, le=60, unit="s",
                              doc="an unchanged position reading this long while enabled is a stuck "
                                  "sensor (needs sensor noise above its resolution); 0 = off")
+    stuck_motion_time: float = spec(0.03, ge=0, le=10, unit="s",
+                                    doc="... this long while the reference travels stuck_travel; 0 = off")
+    stuck_travel: float = spec(0.001, gt=0, le=1, unit="m", doc="reference travel that must show in the reading")
+    position_jump: float = spec(0.006, ge=0, le=0.1, unit="m",
+                                doc="largest plausible change of the reading per period: the axis's top "
+                                    "speed times the period (the simulated rig reaches 4.4 m/s bang-bang "
+                                    "between the pressure limits); 0 = off")
+    jump_count: int = spec(3, ge=1, le=1000, doc="implausible readings in a row that make a fault")
+    oscillation_swings: int = spec(4, ge=0, le=16,
+                                   doc="alternating swings of u at its limits toward the reference that "
+                                       "make a limit cycle; 0 = off")
+    oscillation_band: float = spec(0.002, ge=0, le=1, unit="m", doc="error a swing needs")
+    oscillation_window: float = spec(0.15, gt=0, le=10, unit="s",
+                                     doc="the swings, or a following error on both sides, inside this time")
     overrun_max: int = spec(20, ge=1, doc="overruns allowed per window")
     overrun_window: float = spec(1.0, gt=0, le=60, unit="s")
 
@@ -116,6 +133,7 @@ class SafetyConfig:
 _FIXED_LEVELS = {
     FaultCode.SENSOR_STALE: FaultLevel.DISABLE, FaultCode.SENSOR_RANGE: FaultLevel.DISABLE,
     FaultCode.SENSOR_STUCK: FaultLevel.DISABLE, FaultCode.PRESSURE: FaultLevel.DISABLE,
+    FaultCode.POSITION_JUMP: FaultLevel.DISABLE, FaultCode.OSCILLATION: FaultLevel.DISABLE,
     FaultCode.DSP_HEARTBEAT: FaultLevel.DISABLE, FaultCode.DSP_WATCHDOG: FaultLevel.DISABLE,
     FaultCode.DSP_SENSOR_FAULT: FaultLevel.DISABLE, FaultCode.DSP_OVERPRESSURE: FaultLevel.DISABLE,
     FaultCode.DSP_END_STOP: FaultLevel.STOP, FaultCode.DSP_REBOOTED: FaultLevel.DISABLE,
@@ -150,8 +168,12 @@ class Supervisor:
         self.u_prev = 0.0
         self._started = False
         self._fe_since = math.nan
-        self._stuck_x = math.nan
-        self._stuck_since = math.nan
+        self.jump = JumpFilter(cfg.position_jump, cfg.jump_count, dt)
+        self.stuck = StuckDetector(cfg.stuck_time, cfg.stuck_motion_time, cfg.stuck_travel)
+        self.osc = OscillationDetector(cfg.oscillation_band, cfg.oscillation_swings, cfg.oscillation_window,
+                                       cfg.following_error)
+        self._jump_d = 0.0
+        self._accepted = True
         self._overruns_last = 0
         self._buckets = [0] * _OVERRUN_BUCKETS
         self._bucket = 0
@@ -169,6 +191,11 @@ class Supervisor:
         self.levels[FaultCode.END_POSITION] = FaultLevel(cfg.end_position_level)
         self.levels[FaultCode.FOLLOWING_ERROR] = FaultLevel(cfg.following_level)
         self._bucket_len = cfg.overrun_window / _OVERRUN_BUCKETS
+        if hasattr(self, "jump"):
+            self.jump.configure(cfg.position_jump, cfg.jump_count, self.dt)
+            self.stuck.configure(cfg.stuck_time, cfg.stuck_motion_time, cfg.stuck_travel)
+            self.osc.configure(cfg.oscillation_band, cfg.oscillation_swings, cfg.oscillation_window,
+                               cfg.following_error)
 
     # -- the command path ------------------------------------------------------------
 
@@ -198,16 +225,33 @@ class Supervisor:
 
     # -- the checks ------------------------------------------------------------------
 
+    def plausible(self, t: float, x: float) -> bool:
+        """Whether the estimator may take this (valid, fresh) position reading: a jump beyond
+        safety.position_jump per period is not taken, and counted (FaultCode 106 if it persists)."""
+        jf = self.jump
+        ok = jf.accept(t, x)
+        self._accepted = ok
+        if not ok:
+            self._jump_d = x - jf.x_ok
+        return ok
+
+    @property
+    def rejected(self) -> int:
+        """Position readings rejected as implausible, ever."""
+        return self.jump.rejected
+
     def check(self, t: float, sample, x_ref: float, x1: float, x2: float, x3: float, u: float,
               overruns: int = 0, enabled: bool = False, heartbeat_age: float = math.nan,
-              dsp_fault: int = 0) -> FaultRecord | None:
+              dsp_fault: int = 0, v_ref: float = 0.0) -> FaultRecord | None:
         """Evaluate every check on this cycle; return the most severe new fault, or None.
 
         ``sample`` is a hal.rig.Sample; x_ref, x1..x3 absolute [m, m/s, m/s^2]; u the
         controller's raw output [Pa] (NaN-checked only while ``enabled``); ``overruns`` the
         loop's running total of overrun events (the increase is counted); heartbeat_age [s]
-        NaN when unknown; dsp_fault the DspStatus fault code while the DSP reports FAULT.
-        All new faults go into the history.
+        NaN when unknown; dsp_fault the DspStatus fault code while the DSP reports FAULT;
+        v_ref the reference's velocity [m/s]. A reading ``plausible`` rejected this cycle is
+        not the position the end-position and following checks see (x1 is). All new faults
+        go into the history.
         """
         c = self.cfg
         worst: FaultRecord | None = None
@@ -231,12 +275,20 @@ class Supervisor:
         worst = self._cond(worst, FaultCode.DSP_FAULT, dsp_fault != 0, t, float(dsp_fault))
         hb = heartbeat_age > c.heartbeat_timeout
         worst = self._cond(worst, FaultCode.DSP_HEARTBEAT, hb, t, heartbeat_age)
-        outside = _finite(x) and not (c.x_min - c.x_margin <= x <= c.x_max + c.x_margin)
-        worst = self._cond(worst, FaultCode.END_POSITION, outside, t, x)
-        worst = self._cond(worst, FaultCode.FOLLOWING_ERROR, self._following(t, x_ref - x, enabled), t,
-                           x_ref - x)
-        worst = self._cond(worst, FaultCode.SENSOR_STUCK, self._stuck(t, x, sample.fresh, enabled), t,
-                           t - self._stuck_since)
+        jumped = self.jump.persists
+        worst = self._cond(worst, FaultCode.POSITION_JUMP, jumped, t, self._jump_d)
+        xm = x if self._accepted else x1
+        # while enabled only: enable is refused outside, so every excursion is a rising edge
+        outside = enabled and _finite(xm) and not (c.x_min - c.x_margin <= xm <= c.x_max + c.x_margin)
+        worst = self._cond(worst, FaultCode.END_POSITION, outside, t, xm)
+        e = x_ref - xm
+        worst = self._cond(worst, FaultCode.FOLLOWING_ERROR, self._following(t, e, enabled), t, e)
+        st = self.stuck
+        stuck = st.update(t, x, sample.fresh, enabled, v_ref, self.dt)
+        worst = self._cond(worst, FaultCode.SENSOR_STUCK, stuck, t, t - st.since)
+        lim = self.limits
+        osc = self.osc.update(t, e, u, lim.u_min, lim.u_max, enabled and _finite(e))
+        worst = self._cond(worst, FaultCode.OSCILLATION, osc, t, e)
         nf = 0.0 if _finite(x1) and _finite(x2) and _finite(x3) else 1.0
         if enabled and not _finite(u):
             nf = 2.0
@@ -252,16 +304,6 @@ class Supervisor:
         if self._fe_since != self._fe_since:
             self._fe_since = t
         return t - self._fe_since >= self.cfg.following_time
-
-    def _stuck(self, t: float, x: float, fresh: bool, enabled: bool) -> bool:
-        if not enabled or self.cfg.stuck_time <= 0:
-            self._stuck_since = math.nan
-            return False
-        if x != self._stuck_x or self._stuck_since != self._stuck_since:
-            self._stuck_x = x
-            self._stuck_since = t
-            return False
-        return fresh and t - self._stuck_since >= self.cfg.stuck_time
 
     def _overrun_count(self, t: float, total: int) -> int:
         """Overruns in the last window (fixed buckets: no allocation)."""
@@ -324,7 +366,15 @@ class Supervisor:
         if code == F.SENSOR_RANGE:
             return f"position reading {v:.6g} m is invalid or outside the rig's sensor range"
         if code == F.SENSOR_STUCK:
-            return f"position reading unchanged for {v:.3g} s while enabled (safety.stuck_time {c.stuck_time} s)"
+            return (f"position reading unchanged for {v:.3g} s while enabled (safety.stuck_time {c.stuck_time} s, "
+                    f"or stuck_motion_time {c.stuck_motion_time} s while the reference moves {c.stuck_travel} m)")
+        if code == F.POSITION_JUMP:
+            return (f"position reading jumped {v * 1e3:.3g} mm: {self.jump.run} readings in a row beyond "
+                    f"safety.position_jump {c.position_jump * 1e3:.3g} mm per period, not taken")
+        if code == F.OSCILLATION:
+            return (f"oscillation: u swings between its limits {c.oscillation_swings} times, or the error passes "
+                    f"+-safety.following_error, within safety.oscillation_window {c.oscillation_window} s "
+                    f"(error now {v * 1e3:.2f} mm)")
         if code == F.PRESSURE:
             return f"chamber pressure {v:.6g} Pa > safety.p_max {c.p_max:.6g} Pa"
         if code == F.DSP_HEARTBEAT:
