@@ -120,7 +120,7 @@ def loop_figures(summary: dict, cycles_asked: int) -> dict[str, Any]:
 
 def loop_sim(cycles: int, spin_us: float = 200.0) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
-        extra = ["--socket", f"{d}/s.sock", "--record", f"{d}/run.npy"]
+        extra = ["--socket", f"{d}/s.sock", "--set", f"telemetry.directory={d}", "--record", "run.npy"]
         res = subprocess.run(PNEUSERVO + run_args(cycles, spin_us) + extra, cwd=REPO, capture_output=True,
                              text=True, timeout=cycles / 1000 + 90, check=False)
         if res.returncode != 0:
@@ -145,7 +145,7 @@ def loop_udp(cycles: int, spin_us: float = 200.0) -> dict[str, Any]:
                 raise RuntimeError(f"sim-plant did not start: {err.read_text()[-500:]}")
             time.sleep(0.05)
         res = ns.run(PNEUSERVO + run_args(cycles, spin_us) + ["-i", "udp_multicast", "-c", ns.group,
-                                                             "--socket", f"{d}/s.sock", "--record", f"{d}/run.npy"],
+                                                             "--socket", f"{d}/s.sock", "--set", f"telemetry.directory={d}", "--record", "run.npy"],
                      cwd=REPO, capture_output=True, text=True, timeout=cycles / 1000 + 90)
         dsp.send_signal(signal.SIGTERM)
         dsp_out, _ = dsp.communicate(timeout=20)

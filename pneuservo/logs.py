@@ -28,10 +28,10 @@ _HANDLER_NAME = "pneuservo"
 
 
 def _plain(value: Any) -> Any:
-    """JSON-safe values: numpy scalars as numbers, enums as their value, NaN/inf as strings
+    """JSON-safe values: numpy scalars as numbers, enums as their value, NaN/inf as null
     (json.dumps would write the bare NaN token, which no JSON parser accepts)."""
     if isinstance(value, float):
-        return value if math.isfinite(value) else str(value)
+        return value if math.isfinite(value) else None
     if isinstance(value, (str, int, bool)) or value is None:
         return value
     if isinstance(value, enum.Enum):

@@ -119,7 +119,7 @@ def test_make_command_is_what_the_loop_uses_for_start_up_commands():
 def test_replies_are_strict_json_on_one_line():
     line = format_reply(9, True, {"x": math.nan, "v": math.inf, "s": (1, 2)})
     assert line.endswith(b"\n") and line.count(b"\n") == 1
-    assert json.loads(line) == {"id": 9, "ok": True, "result": {"x": "nan", "v": "inf", "s": [1, 2]}}
+    assert json.loads(line) == {"id": 9, "ok": True, "result": {"x": None, "v": None, "s": [1, 2]}}
     assert json.loads(format_reply(None, False, error="a\nb")) == {"id": None, "ok": False, "error": "a b"}
 
 

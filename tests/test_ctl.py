@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -90,7 +91,21 @@ def test_no_daemon_is_a_clear_error(capsys, tmp_path):
     code = main(["ctl", "--socket", str(tmp_path / "none.sock"), "status"])
     err = capsys.readouterr().err
     assert code == 2
-    assert err == f"pneuservo ctl: the daemon is not running (nothing listens on {tmp_path / 'none.sock'})\n"
+    assert err == f"pneuservo ctl: no daemon answers: tried {tmp_path / 'none.sock'} (no such file)\n"
+
+
+def test_without_socket_every_candidate_is_tried_in_order_and_named(capsys, tmp_path, monkeypatch):
+    from pneuservo.daemon import paths
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.setattr(paths, "RUNTIME_DIR", tmp_path / "run")
+    monkeypatch.setattr(paths, "TMP_DIR", tmp_path / "tmp")
+    (tmp_path / "pneuservo.sock").touch()  # a stale file, not a socket anyone listens on
+    code = main(["ctl", "status"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err == (f"pneuservo ctl: no daemon answers: tried {tmp_path}/pneuservo.sock (nothing listens), "
+                   f"{tmp_path}/run/pneuservo.sock (no such file), {tmp_path}/tmp/pneuservo-{os.getuid()}.sock (no such file)\n")
 
 
 def test_render_is_readable():

@@ -88,7 +88,7 @@ def check_safe_end(summary: dict, rec: np.ndarray) -> None:
 
 def test_run_for_2_s_enabled_exits_0_with_the_rig_safe(rundir):
     proc = start_run(rundir, "--duration", "2", "--enable", "--trajectory", "sine:amplitude=0.03,frequency=1",
-                     "--record", str(rundir / "run.npy"), *CALM)
+                     "--set", f"telemetry.directory={rundir}", "--record", "run.npy", *CALM)
     rc, out, err = finish(proc, timeout=60)
     assert rc == 0, err[-3000:]
     summary = last_json(out)
@@ -111,7 +111,7 @@ def test_run_for_2_s_enabled_exits_0_with_the_rig_safe(rundir):
 
 def test_sigterm_during_motion_writes_the_safe_output_and_exits_0(rundir):
     proc = start_run(rundir, "--enable", "--trajectory", "sine:amplitude=0.05,frequency=2",
-                     "--record", str(rundir / "run.npy"), "--no-realtime")
+                     "--set", f"telemetry.directory={rundir}", "--record", "run.npy", "--no-realtime")
     try:
         st = wait_for(rundir, proc, lambda s: s.get("state") == "enabled")
         assert st["controller"] == "mdsc"

@@ -42,7 +42,7 @@ def test_json_lines_when_not_a_terminal():
     assert recs[0] == {**recs[0], "event": "state", "level": "info", "logger": "service", "pid": 123,
                        "old": "disabled", "new": "enabled", "x": 0.0125}
     assert recs[0]["timestamp"].endswith("Z")
-    assert recs[1]["value"] == "nan" and recs[1]["code"] == 17
+    assert recs[1]["value"] is None and recs[1]["code"] == 17
     assert recs[1]["level"] == "warning" and recs[1]["level_"] == "stop"  # the fault's level is kept
     assert recs[2]["event"] == "bus vcan0 is down" and recs[2]["logger"] == "can.interfaces"
 

@@ -264,7 +264,9 @@ def test_reload_sighup_recording_and_a_loop_that_does_not_answer():
 
         for outside in ("/tmp/elsewhere.npy", "../escape.npy"):  # a client never picks where the service writes
             refused = d.request("record", {"action": "start", "path": outside})
-            assert not refused["ok"] and "must be a relative path inside telemetry.directory" in refused["error"]
+            assert not refused["ok"] and refused["error"] == (
+                f"record: {outside}: outside telemetry.directory ({d.records}): "
+                "a recording path is relative to it and stays inside it")
         start = d.request("record", {"action": "start", "path": "run1.npy"})
         assert start["ok"] and start["result"]["path"] == str(d.records / "run1.npy")
         assert not d.request("record", {"action": "start"})["ok"]  # already recording

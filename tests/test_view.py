@@ -13,6 +13,7 @@ import subprocess
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 from typing import Iterator
 
@@ -191,9 +192,39 @@ def test_an_absent_daemon_is_reported_not_fatal(tmp_path):
     hub = Hub(10.0)
     link = DaemonLink(hub, Feed(hub, 5), tmp_path / "none.sock")
     assert link.poll() is False
-    assert hub.status["daemon"] == "unreachable" and "the daemon is not running" in hub.status["error"]
-    with pytest.raises(CommandError, match="not running"):
+    assert hub.status["daemon"] == "unreachable"
+    assert hub.status["error"] == f"no daemon answers: tried {tmp_path / 'none.sock'} (no such file)"
+    with pytest.raises(CommandError, match="no daemon answers"):
         link.command("enable", {})
+
+
+def test_a_view_started_before_the_daemon_finds_it_when_it_comes_up(tmp_path):
+    """Both find the socket the same way (pneuservo.daemon.paths): here in $XDG_RUNTIME_DIR,
+    the first candidate, with no --socket given to either."""
+    env = {**os.environ, "XDG_RUNTIME_DIR": str(tmp_path)}
+    view = subprocess.Popen(PNEUSERVO + ["view", "--port", "0"], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    run = None
+    try:
+        url = json.loads(view.stdout.readline())["url"]
+
+        def status() -> dict:
+            with urllib.request.urlopen(url + "api/status", timeout=10) as r:
+                return json.loads(r.read())
+
+        assert status()["daemon"] == "unreachable"
+        run = subprocess.Popen(PNEUSERVO + ["run", *CALM], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while (st := status())["daemon"] != "connected":
+            assert time.monotonic() < deadline, st
+            time.sleep(0.2)
+        assert st["service"]["token_file"] == str(tmp_path / "pneuservo.token")
+    finally:
+        for p in (run, view):
+            if p is not None:
+                p.send_signal(signal.SIGTERM)
+                p.communicate(timeout=30)
 
 
 def test_cli_refuses_bad_arguments_in_one_line():

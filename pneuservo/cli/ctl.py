@@ -8,6 +8,7 @@ exits 1. Exit 2 if the daemon cannot be reached. --json prints the daemon's raw 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -28,7 +29,9 @@ FRESH_AFTER = 0.01  # s
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--socket", metavar="PATH", help="the daemon's socket (default: from --config's daemon.socket)")
+    p.add_argument("--socket", metavar="PATH",
+                   help="the daemon's socket (default: --config's daemon.socket, else the standard places "
+                        "in the order pneuservo run binds them: $XDG_RUNTIME_DIR, /run/pneuservo, /tmp)")
     p.add_argument("--config", metavar="FILE", help="config file to take daemon.socket from")
     p.add_argument("--json", action="store_true", help="print the raw JSON reply")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout (default 5 s)")
@@ -86,32 +89,24 @@ def parse_values(items: list[str]) -> dict[str, Any]:
     return values
 
 
-def socket_path(args: argparse.Namespace) -> Path:
-    if args.socket:
-        return Path(args.socket)
+def socket_candidates(args: argparse.Namespace) -> list[Path]:
+    """--socket, else the candidates of pneuservo.daemon.paths for --config's daemon section."""
     from pneuservo.config.loader import load
+    from pneuservo.daemon import paths
 
-    return load(args.config).daemon.socket_path(server=False)
+    dcfg = load(args.config).daemon
+    return paths.candidates(dataclasses.replace(dcfg, socket=args.socket) if args.socket else dcfg)
 
 
 class Client:
-    """One connection to the daemon: request() sends a line and returns the decoded reply."""
+    """One connection to the daemon: request() sends a line and returns the decoded reply.
+    ``paths`` are tried in order (pneuservo.daemon.paths.connect); ``path`` is the one that answered."""
 
-    def __init__(self, path: Path, timeout: float) -> None:
-        self.path, self.timeout = path, timeout
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self.sock.settimeout(timeout)
-        try:
-            self.sock.connect(str(path))
-        except (FileNotFoundError, ConnectionRefusedError):
-            self.sock.close()
-            raise CommandError(f"the daemon is not running (nothing listens on {path})") from None
-        except PermissionError:
-            self.sock.close()
-            raise CommandError(f"permission denied on {path}: commanding needs the daemon's group") from None
-        except OSError as exc:
-            self.sock.close()
-            raise CommandError(f"cannot connect to {path}: {exc.strerror or exc}") from None
+    def __init__(self, paths: Path | list[Path], timeout: float) -> None:
+        from pneuservo.daemon.paths import connect
+
+        self.timeout = timeout
+        self.sock, self.path = connect([paths] if isinstance(paths, (str, Path)) else list(paths), timeout)
         self.file = self.sock.makefile("rb")
         self.next_id = 1
 
@@ -188,7 +183,7 @@ def wait_motion(client: Client, timeout: float) -> tuple[bool, str]:
 
 
 def main(args: argparse.Namespace) -> int:
-    client = Client(socket_path(args), args.timeout)
+    client = Client(socket_candidates(args), args.timeout)
     try:
         return _run(client, args)
     except BrokenPipeError:  # `ctl status | head`: the reader left, nothing is wrong

@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", action="store_true",
                    help="perform the excitation run on the configured rig through the daemon's loop (needs --record)")
     p.add_argument("--write-profile", metavar="FILE.csv",
-                   help="only write the excitation as a t,x profile (for `pneuservo ctl trajectory profile:file=...`)")
+                   help="only write the excitation as a t,x profile (for pneuservo ctl trajectory profile:file=...)")
     p.add_argument("--no-realtime", action="store_true", help="with --rig on the in-process sim: simulated time")
     p.add_argument("--amplitude", type=float, default=0.02, help="excitation peak [m] (default 0.02)")
     p.add_argument("--f0", type=float, default=0.5, help="lowest excitation line [Hz]")

@@ -19,7 +19,8 @@ import numpy as np
 
 from pneuservo import config as config_mod
 from pneuservo import metrics, paper, sim
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, output_dir
+from pneuservo.daemon.commands import jsonable
 
 DECIMATE = 5  # samples kept for the plots
 
@@ -152,8 +153,7 @@ def write_report(out: Path, results: dict, claims: list[paper.Claim], spread: li
 
 def main(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config, args.overrides)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out, "--out")
     start = time.perf_counter()
     todo = paper.jobs()
     seeded = paper.seed_jobs()
@@ -178,22 +178,9 @@ def main(args: argparse.Namespace) -> int:
                     for k, m in table.items()],
            "discretisation": [{"case": k[0], "period": paper.FINE_PERIOD if k[1] else cfg.loop.period,
                                "lead": k[2], **m} for k, m in dt_table.items()]}
-    (out / "metrics.json").write_text(json.dumps(_clean(doc), indent=1))
+    (out / "metrics.json").write_text(json.dumps(jsonable(doc), indent=1, allow_nan=False))
     held = sum(c.holds for c in claims)
     print(f"{len(todo)} runs in {elapsed:.1f} s; {held}/{len(claims)} claims hold; report: {out / 'report.md'}")
     for c in claims:
         print(f"  [{'x' if c.holds else ' '}] {c.text}: {c.value:.4g} ({'>=' if c.at_least else '<='} {c.bound:g})")
     return 0
-
-
-def _clean(v):
-    """Strict JSON: numpy scalars to Python, non-finite numbers (a run that never settled) to null."""
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pneuservo.cli.main import output_file
 from pneuservo.daemon import telemetry
 from pneuservo.errors import CommandError
 
@@ -100,13 +101,16 @@ def draw(d: np.ndarray, out: str | Path, title: str) -> None:
 def main(args: argparse.Namespace) -> int:
     try:
         d = telemetry.load(args.file)
-    except (OSError, ValueError, telemetry.TelemetryError) as exc:
-        raise CommandError(f"{args.file}: cannot read the recording: {exc}") from None
+    except telemetry.TelemetryError as exc:  # names the file, what it is and what was expected
+        raise CommandError(str(exc)) from None
+    except (OSError, ValueError) as exc:
+        raise CommandError(f"{args.file}: cannot read the recording: {getattr(exc, 'strerror', None) or exc}") from None
     d = select(d, args.start, args.end)
     if d.size == 0:
         raise CommandError(f"{args.file}: no records in the selected time range")
     path = Path(args.file)
-    out = Path(args.out) if args.out else (path / "recording.png" if path.is_dir() else path.with_suffix(".png"))
+    out = output_file(args.out if args.out else (path / "recording.png" if path.is_dir() else path.with_suffix(".png")),
+                      "--out")
     draw(d, out, args.title or path.name)
     lost = int(np.sum(np.maximum(np.diff(d["seq"]) - 1, 0)))  # gaps in seq: records the ring overwrote
     print(f"{out}: {d.size} records, t {d['t'][0]:.3f}..{d['t'][-1]:.3f} s, {lost} lost")

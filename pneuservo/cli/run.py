@@ -2,7 +2,9 @@
 
 On the built-in simulated rig (rig.backend: sim) it needs nothing else; -i/-c (or --serial)
 put it on a bus, e.g. next to `pneuservo sim-plant`. It starts disabled unless --enable is
-given; `pneuservo ctl` commands it while it runs. SIGTERM or SIGINT (or the end of
+given; `pneuservo ctl` commands it while it runs. At the end it prints every final figure as
+one JSON line on stdout and a short summary on stderr (duration, tracking error while enabled,
+valve switchings, overruns, faults, recording). SIGTERM or SIGINT (or the end of
 --duration) puts the rig in its safe state and exits 0; SIGHUP reloads gains and limits
 from the config file.
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
 from pneuservo.cli.main import add_config_arguments
@@ -29,17 +32,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory", metavar="SPEC",
                    help="after enabling, run this trajectory relative to the start position "
                         "(e.g. 'sine:amplitude=0.05,frequency=1'; implies --enable)")
-    p.add_argument("--record", metavar="PATH", help="record the telemetry of the whole run to PATH")
+    p.add_argument("--record", metavar="PATH",
+                   help="record the telemetry of the whole run to PATH, taken relative to telemetry.directory "
+                        "(default recordings/) and refused outside it, as for ctl record")
 
 
 def main(args: argparse.Namespace) -> int:
     from pneuservo.config.loader import load
     from pneuservo.daemon.commands import jsonable
     from pneuservo.daemon.loop import run_loop
+    from pneuservo.daemon.summary import human
+    from pneuservo.daemon.telemetry import recording_target
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise CommandError(f"--duration {args.duration}: must be a positive number of seconds")
     cfg = apply_bus_arguments(load(args.config, args.overrides), args)
+    recording = None
+    if args.record is not None:  # refused here, before the rig is opened, under ctl record's rule
+        try:
+            target, create = recording_target(cfg.telemetry.directory, args.record, "")
+        except ValueError as exc:
+            raise CommandError(f"--record {exc}") from None
+        recording = {"path": str(target), "created": cfg.telemetry.directory if create else None}
     summary: dict = {}
     try:
         return run_loop(cfg, duration=args.duration, realtime=not args.no_realtime, socket=args.socket,
@@ -47,5 +61,7 @@ def main(args: argparse.Namespace) -> int:
                         record=args.record, config_path=args.config, overrides=tuple(args.overrides),
                         summary=summary)
     finally:
-        if summary:  # the run's final figures, one line, also when it stopped on an error
-            print(json.dumps(jsonable(summary)), flush=True)
+        if summary:  # the run's final figures, also when it stopped on an error
+            summary["recording"] = recording
+            print(json.dumps(jsonable(summary)), flush=True)  # all of them, one JSON line on stdout
+            print(human(summary), file=sys.stderr, flush=True)  # the few a user reads

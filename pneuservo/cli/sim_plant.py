@@ -104,5 +104,7 @@ def main(args: argparse.Namespace) -> int:
             events.close()
         if slave >= 0:
             os.close(slave)
-    print(json.dumps(summary), flush=True)
+    from pneuservo.daemon.commands import jsonable
+
+    print(json.dumps(jsonable(summary), allow_nan=False), flush=True)  # null, never a bare NaN
     return 0

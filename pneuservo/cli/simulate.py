@@ -15,7 +15,7 @@ import numpy as np
 
 from pneuservo import config as config_mod
 from pneuservo import metrics, sim, trajectory
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, output_file
 from pneuservo.errors import CommandError
 
 
@@ -93,6 +93,9 @@ def describe(s: sim.Scenario) -> str:
 
 def main(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config, args.overrides)
+    for path, option in ((args.out, "--out"), (args.plot, "--plot")):  # before the run, not after
+        if path:
+            output_file(path, option)
     scenario = scenario_from_args(args, cfg)
     result = sim.run(cfg, scenario)
     d = result.data
@@ -102,7 +105,9 @@ def main(args: argparse.Namespace) -> int:
     if args.plot:
         plot(args.plot, result, describe(scenario))
     if args.json:
-        print(json.dumps(m.as_dict()))
+        from pneuservo.daemon.commands import jsonable
+
+        print(json.dumps(jsonable(m.as_dict()), allow_nan=False))  # a run that never settled: null
     else:
         print(describe(scenario))
         for key, value in m.as_dict().items():

@@ -11,6 +11,7 @@ paste it into the page. Stops on SIGINT or SIGTERM.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -24,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this PC only)")
     p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
-    p.add_argument("--socket", metavar="PATH", help="the daemon's socket (default: from --config's daemon.socket)")
+    p.add_argument("--socket", metavar="PATH",
+                   help="the daemon's socket (default: as pneuservo ctl finds it; a daemon started later is found)")
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ",
                    help="display rows per second (the loop's 1 kHz decimated; default 200)")
     p.add_argument("--history", type=float, default=60.0, metavar="S",
@@ -44,11 +46,14 @@ def main(args: argparse.Namespace) -> int:
     if not 1.0 <= args.history <= 600.0:
         raise CommandError(f"--history {args.history:g}: must be 1..600 s")
     cfg = load(args.config, args.overrides)
-    sock = args.socket or str(cfg.daemon.socket_path(server=False))
+    from pneuservo.daemon import paths
+
+    dcfg = dataclasses.replace(cfg.daemon, socket=args.socket) if args.socket else cfg.daemon
+    socks = paths.candidates(dcfg)
     factor = max(1, round(1.0 / (cfg.loop.period * args.rate)))
     hub = Hub(args.history)
     feed = Feed(hub, factor)
-    link = DaemonLink(hub, feed, sock, timeout=cfg.daemon.reply_timeout + 1.0)
+    link = DaemonLink(hub, feed, socks, timeout=cfg.daemon.reply_timeout + 1.0)
     try:
         server = ViewServer((args.host, args.port), hub, link, cfg, 1.0 / (cfg.loop.period * factor))
     except OSError as exc:
@@ -66,9 +71,8 @@ def main(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2}, daemon=True)
     thread.start()
-    from pneuservo.view.token import token_path
-
-    print(json.dumps({"url": server.url, "socket": sock, "token_file": str(token_path(cfg.daemon, sock))}),
+    sock = paths.client_path(dcfg)  # where a daemon listens now, else the first candidate
+    print(json.dumps({"url": server.url, "socket": str(sock), "token_file": str(paths.token_path(dcfg, sock))}),
           flush=True)
     try:
         while not stop.wait(0.5):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -163,9 +164,12 @@ def rig_run(cfg: Config, excitation: Excitation, record_path: str, profile_path:
     excitation.check_stroke(stroke_of(cfg))
     write_profile(excitation, profile_path, cfg.loop.period)
     cfg = sim.replace_path(cfg, "controller.kind", excitation.controller)
+    # identify's --record names a file; the daemon records inside telemetry.directory (its rule)
+    record = Path(record_path).absolute()
+    cfg = sim.replace_path(cfg, "telemetry.directory", str(record.parent))
     summary: dict = {}
     code = run_loop(cfg, duration=excitation.duration + 0.3, realtime=realtime, enable=True,
-                    trajectory=f"profile:file={profile_path}", record=record_path, summary=summary)
+                    trajectory=f"profile:file={profile_path}", record=record.name, summary=summary)
     if code != 0:
         raise CommandError(f"the excitation run ended with code {code}: {summary.get('fault') or summary}")
     return summary

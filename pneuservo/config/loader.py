@@ -88,8 +88,8 @@ def load(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Confi
     """
     file = Path(path) if path is not None else DEFAULT_CONFIG
     data = read_yaml(file)
-    if data is None:
-        data = {}
+    if data is None:  # on a service an empty file is a truncated write far more often than a wish
+        raise ConfigError(f"{file}: no settings (empty, or only comments): refused as a likely truncated write; {{}} means all defaults")
     if not isinstance(data, dict):
         raise ConfigError(f"{file}: top level must be a mapping of sections, got {type(data).__name__}")
     overrides = list(overrides)

@@ -244,7 +244,7 @@ def format_reply(req_id: Any, ok: bool, result: Any = None, error: str = "") -> 
 
 def jsonable(obj: Any) -> Any:
     """Plain JSON data: enums by value, dataclasses as dicts, tuples as lists, non-finite
-    floats as the strings 'nan', 'inf', '-inf' (strict JSON has no such numbers)."""
+    floats as null (strict JSON has no such numbers; null is what every parser reads as "none")."""
     if isinstance(obj, bool) or obj is None or isinstance(obj, str):
         return obj
     if isinstance(obj, enum.Enum):
@@ -252,7 +252,7 @@ def jsonable(obj: Any) -> Any:
     if isinstance(obj, int):
         return int(obj)
     if isinstance(obj, float):
-        return obj if math.isfinite(obj) else str(obj)
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, Mapping):
         return {str(jsonable(k)): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, set, frozenset)):

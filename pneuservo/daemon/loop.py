@@ -36,6 +36,7 @@ import argparse
 import dataclasses
 import gc
 import multiprocessing
+import os
 import resource
 import signal
 import time
@@ -44,10 +45,11 @@ from hal.drivers import open_link
 from hal.rig import Rig, RigState
 from pneuservo.cli.busargs import apply_bus_arguments
 from pneuservo.config.schema import Config
-from pneuservo.daemon import notify, rt, status
+from pneuservo.daemon import notify, paths, rt, status
 from pneuservo.daemon.commands import Command, make_command
 from pneuservo.daemon.drive import Drive, DriveState
 from pneuservo.daemon.stats import LoopStats
+from pneuservo.daemon.summary import RunFigures
 from pneuservo.daemon.supervisor import FaultCode
 from pneuservo.daemon.timer import RealTime, Simulated, Timer
 from pneuservo.errors import CommandError, RigError
@@ -110,6 +112,7 @@ class Loop:
         self.watchdog = notify.watchdog_interval()
         self.last_state: DriveState | None = None
         self.out = None  # the drive's (reused) DriveOutput, for the stop path
+        self.figures = RunFigures(timer.period * 1e-9)  # tracking error and valve switchings, for the summary
 
     def run(self) -> int:
         cfg_rt = self.cfg.realtime
@@ -125,6 +128,7 @@ class Loop:
         wd_overruns = 0
         push = self.telemetry.push if self.telemetry is not None else None
         poll, reply = self.ipc.poll_commands, self.ipc.reply
+        figures, enabled = self.figures.cycle, DriveState.ENABLED
         n = 0
         gc_due = False
         timer.start()
@@ -153,6 +157,7 @@ class Loop:
             else:
                 rig.safe()
             c3 = clock()
+            figures(out.state is enabled, sample.x - out.x_ref, rig.last_valve)
             if push is not None:
                 push(t, out.x_ref, sample.x, out.x1, out.x2, out.x3, out.u if out.active else 0.0,
                      rig.last_voltage, float(rig.last_valve), sample.p1, sample.p2, STATE_CODES[out.state], float(out.fault),
@@ -299,9 +304,12 @@ def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = Tru
     old = {s: signal.signal(s, flags.on_stop) for s in (signal.SIGTERM, signal.SIGINT)}
     old[signal.SIGHUP] = signal.signal(signal.SIGHUP, flags.on_reload)
     dt = cfg.loop.period
-    loop_end = proc = rig = None
+    loop_end = proc = rig = lock = None
     code = 0
     try:
+        # Another daemon on this socket is found before the rig is touched: opening it would
+        # configure and activate a DSP that the other daemon is driving.
+        lock = paths.hold_lock(paths.server_path(cfg.daemon))
         rig = open_rig(cfg)
         drive = Drive(cfg, dt, rig=rig)  # the rig: its DSP heartbeat and status for the supervisor
         loop_end, service_end = ipc.make_channels(cfg)
@@ -342,6 +350,8 @@ def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = Tru
         for s, h in old.items():
             signal.signal(s, h)
         notify.close()
+        if lock is not None:
+            os.close(lock)
     if code:
         raise ipc.ServiceError("the service process died: the rig was put in its safe state and the loop stopped")
     return code
@@ -370,7 +380,7 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
              "rig": {"voltage": loop.rig.last_voltage, "valve": float(loop.rig.last_valve), "state": loop.rig.state.value,
                      **loop.rig.stats},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
-             "loop": loop.stats.summary()}
+             "loop": loop.stats.summary(), "tracking": loop.figures.as_dict(t)}
     loop.ipc.event("stopped", **final)
     return final
 

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pneuservo.config.typed import Invalid, spec
+from pneuservo.daemon import paths
 from pneuservo.daemon.ipc import ServiceError
 
-RUNTIME_DIR = Path("/run/pneuservo")
 OUT_LIMIT = 1 << 20  # bytes of replies a client may leave unread before it is dropped
 
 
@@ -32,7 +32,8 @@ OUT_LIMIT = 1 << 20  # bytes of replies a client may leave unread before it is d
 class DaemonConfig:
     """The command socket and the service process."""
 
-    socket: str = spec("", doc="socket path; empty: /run/pneuservo/, else $XDG_RUNTIME_DIR, else /tmp")
+    socket: str = spec("", doc="socket path; empty: $XDG_RUNTIME_DIR, /run/pneuservo, /tmp, the first writable "
+                                   "(pneuservo.daemon.paths)")
     mode: int = spec(0o660, ge=0, le=0o777, doc="socket file mode (YAML 0660 is octal)")
     group: str = spec("", doc="group to own the socket (empty: the service's own group)")
     max_line: int = spec(65536, ge=256, le=16 << 20, unit="B", doc="longest request line")
@@ -48,24 +49,12 @@ class DaemonConfig:
             raise Invalid("socket", "must be a path of at most 107 bytes (AF_UNIX limit)")
 
     def candidates(self) -> list[Path]:
-        if self.socket:
-            return [Path(self.socket)]
-        out = [RUNTIME_DIR / "pneuservo.sock"]
-        if os.environ.get("XDG_RUNTIME_DIR"):
-            out.append(Path(os.environ["XDG_RUNTIME_DIR"]) / "pneuservo.sock")
-        out.append(Path(f"/tmp/pneuservo-{os.getuid()}.sock"))
-        return out
+        return paths.candidates(self)
 
     def socket_path(self, server: bool = False) -> Path:
-        """The server binds the first candidate whose directory it can write; a client uses the
-        first candidate that exists (else the first, for its error message)."""
-        paths = self.candidates()
-        for p in paths:
-            if server and p.parent.is_dir() and os.access(p.parent, os.W_OK | os.X_OK):
-                return p
-            if not server and p.exists():
-                return p
-        return paths[0] if not server or self.socket else paths[-1]
+        """The socket the daemon binds (server), or the one a client would use now
+        (pneuservo.daemon.paths)."""
+        return paths.server_path(self) if server else paths.client_path(self)
 
 
 def bind_socket(dcfg: DaemonConfig) -> tuple[socket.socket, Path]:

@@ -192,18 +192,15 @@ class Service(SocketServer):
             return True, result
         if self.writer is not None:
             return False, f"record: already recording to {self.writer.path}"
-        directory = Path(tcfg.directory)
-        if path is None:
-            target = directory / time.strftime("run-%Y%m%d-%H%M%S.npy")
-        elif from_client:
-            # Anyone in the socket's group may record, so a client's path stays inside the
-            # telemetry directory: the service never writes where a client points it.
-            target = directory / path
-            inside = directory.resolve()
-            if Path(path).is_absolute() or inside not in (target.resolve(), *target.resolve().parents):
-                return False, f"record: {path}: must be a relative path inside telemetry.directory ({directory})"
-        else:
-            target = Path(path)  # the operator's own --record on the command line
+        # One rule for `run --record` and a client's `record start` (telemetry.recording_target):
+        # anyone in the socket's group may record, so no path leaves telemetry.directory.
+        try:
+            target, create = telemetry.recording_target(tcfg.directory, path,
+                                                        time.strftime("run-%Y%m%d-%H%M%S.npy"))
+        except ValueError as exc:
+            return False, f"record: {exc}"
+        if create:
+            self.log.info("record_directory_created", directory=tcfg.directory)
         try:
             ring = self.end.telemetry
             if ring is None:
@@ -216,7 +213,7 @@ class Service(SocketServer):
         except (OSError, telemetry.TelemetryError) as exc:
             return False, f"record: cannot record to {target}: {getattr(exc, 'strerror', None) or exc}"
         self.log.info("record_start", path=str(self.writer.path))
-        return True, {"path": str(self.writer.path), "recording": True}
+        return True, {"path": str(self.writer.path), "recording": True, "created": tcfg.directory if create else None}
 
     def drain(self) -> None:
         try:

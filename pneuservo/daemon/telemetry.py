@@ -52,13 +52,39 @@ _HEAD_AT = 64  # the head counter on its own cache line
 _DATA_AT = 128
 
 
+RECORD_RULE = ("a recording path is taken relative to telemetry.directory and must stay inside it "
+               "(an absolute path only if it is inside); the directory itself is created if missing, "
+               "a directory below it must exist")
+
+
+def recording_target(directory: str | Path, path: str | None, default_name: str) -> tuple[Path, bool]:
+    """Where a recording of ``path`` goes under the one rule of RECORD_RULE, for `run --record`
+    and `ctl record start` alike, and whether telemetry.directory has to be created; ValueError
+    with a one-line reason when the rule refuses it. Nothing is created here."""
+    base = Path(directory)
+    name = path if path is not None else default_name
+    if not name or "\0" in name:
+        raise ValueError(f"{name!r}: not a file name")
+    target = (base / name).with_suffix(".npy")
+    inside = base.resolve()
+    if inside not in target.resolve().parents:
+        raise ValueError(f"{name}: outside telemetry.directory ({base}): a recording path is relative to it "
+                         "and stays inside it")
+    if target.resolve().parent != inside and not target.parent.is_dir():
+        raise ValueError(f"{name}: no directory {target.parent} (only telemetry.directory itself is created)")
+    if base.exists() and not base.is_dir():
+        raise ValueError(f"{name}: telemetry.directory {base} is not a directory")
+    return target, not base.exists()
+
+
 @dataclasses.dataclass(frozen=True)
 class TelemetryConfig:
     """Recording of every cycle: the ring between the processes and the files the service writes."""
 
     enabled: bool = spec(False, doc="record every cycle from start-up into directory "
                                     "(the ring and the record command work either way)")
-    directory: str = spec("recordings", doc="where recordings go; relative to the working directory")
+    directory: str = spec("recordings", doc="where recordings go (relative: to the daemon's working "
+                                            "directory); every recording stays inside it (recording_target)")
     ring_capacity: int = spec(16384, ge=1024, le=1 << 24, doc="records the ring holds (16 s at 1 kHz)")
     rotate_bytes: int = spec(64 << 20, ge=0, unit="B", doc="start a new segment at this size; 0 = never")
     rotate_seconds: float = spec(3600.0, ge=0, unit="s", doc="start a new segment after this much "
@@ -386,12 +412,38 @@ def glob_escape(text: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", text)
 
 
+EXPECTED = "expected a .npy file of telemetry records, as pneuservo run --record and ctl record write"
+
+
+def _what(head: bytes) -> str:
+    """What a file that is not .npy looks like, from its first bytes."""
+    if head.startswith(b"PK"):
+        return "a zip archive (.npz?)"
+    if not head:
+        return "an empty file"
+    try:
+        text = head.decode()
+    except UnicodeDecodeError:
+        return "a binary file of unknown format"
+    first = text.splitlines()[0][:40] if text.strip() else ""
+    return f"a text file (first line {first!r})" if first.isprintable() else "a binary file of unknown format"
+
+
 def load(path: str | Path) -> np.ndarray:
     """A recording (file or directory) as one structured array of dtype RECORD, in order."""
     parts = []
     for p in segments(path):
-        a = np.load(p, allow_pickle=False)
+        with open(p, "rb") as f:
+            head = f.read(256)
+        if not head.startswith(b"\x93NUMPY"):
+            raise TelemetryError(f"{p}: {_what(head)}, not a pneuservo recording ({EXPECTED})")
+        try:
+            a = np.load(p, allow_pickle=False)
+        except ValueError:  # object arrays need pickle, which a recording never does: never load one
+            raise TelemetryError(f"{p}: a .npy file of Python objects or a damaged one, not a pneuservo "
+                                 f"recording ({EXPECTED})") from None
         if a.dtype.names is None or not set(FIELDS) <= set(a.dtype.names):
-            raise TelemetryError(f"{p}: not a pneuservo recording (fields {a.dtype.names})")
+            what = f"fields {', '.join(a.dtype.names)}" if a.dtype.names else f"a {a.dtype} array of shape {a.shape}"
+            raise TelemetryError(f"{p}: a .npy file with {what}, not a pneuservo recording ({EXPECTED})")
         parts.append(a)
     return np.concatenate(parts) if parts else np.empty(0, RECORD)

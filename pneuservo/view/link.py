@@ -47,10 +47,14 @@ def validate(body: bytes, cfg: Config | None) -> tuple[Any, str, dict]:
 class DaemonLink(threading.Thread):
     """Keeps the hub's status and fault history current; ``command()`` sends one command."""
 
-    def __init__(self, hub: Hub, feed: Feed, socket_path: Path, timeout: float = 5.0,
+    def __init__(self, hub: Hub, feed: Feed, socket_paths: Path | list[Path], timeout: float = 5.0,
                  period: float = 0.2) -> None:
         super().__init__(name="pneuservo-view-link", daemon=True)
-        self.hub, self.feed, self.socket_path = hub, feed, Path(socket_path)
+        self.hub, self.feed = hub, feed
+        # every connection tries these in order (pneuservo.daemon.paths), so a daemon that comes
+        # up after the view, on any of them, is found
+        self.socket_paths = [Path(socket_paths)] if isinstance(socket_paths, (str, Path)) else list(socket_paths)
+        self.socket_path = self.socket_paths[0]  # the one that answered last
         self.timeout, self.period = timeout, period
         self.token_file: Path | None = None  # from the daemon's status
         self._client: Client | None = None
@@ -75,7 +79,8 @@ class DaemonLink(threading.Thread):
         now = time.monotonic() if now is None else now
         try:
             if self._client is None:
-                self._client = Client(self.socket_path, self.timeout)
+                self._client = Client(self.socket_paths, self.timeout)
+                self.socket_path = self._client.path
             reply, _ = self._client.request("status")
             if not reply.get("ok"):
                 self.hub.set_status({"daemon": "starting", "error": reply.get("error", "")})
@@ -108,7 +113,7 @@ class DaemonLink(threading.Thread):
     def command(self, name: str, args: dict) -> dict:
         """Send one validated command on a connection of its own; the daemon's reply
         ({"ok", "result"} or {"ok": False, "error"}). Raises CommandError if it cannot be reached."""
-        client = Client(self.socket_path, self.timeout)
+        client = Client(self.socket_paths, self.timeout)
         try:
             reply, _ = client.request(name, args)
         finally:

@@ -25,10 +25,9 @@ MAX_TOKEN = 256  # bytes: a longer presented token is refused before any compari
 
 def token_path(dcfg, socket_path: Path | str | None = None) -> Path:
     """Where the token lives: daemon.token_file, else beside the socket with suffix .token."""
-    if dcfg.token_file:
-        return Path(dcfg.token_file)
-    sock = Path(socket_path) if socket_path is not None else dcfg.socket_path(server=False)
-    return sock.with_name(sock.stem + ".token")
+    from pneuservo.daemon import paths
+
+    return paths.token_path(dcfg, socket_path if socket_path is not None else paths.client_path(dcfg))
 
 
 def write_token(path: Path, group: str = "") -> str:
