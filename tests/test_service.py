@@ -46,11 +46,11 @@ class Daemon:
     """`pneuservo run` in a subprocess, with its own config file and a socket it can share
     with a second uid (the directory is traversable, the socket file is 0660)."""
 
-    def __init__(self) -> None:
+    def __init__(self, **daemon: object) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="pneuservo-test-", dir="/tmp"))
         os.chmod(self.dir, 0o711)
         self.sock, self.config, self.records = self.dir / "d.sock", self.dir / "d.yaml", self.dir / "rec"
-        write_config(self.config, self.sock, self.records)
+        write_config(self.config, self.sock, self.records, **daemon)
         self.proc = subprocess.Popen([*PNEUSERVO, "run", "--config", str(self.config), "--duration", "120"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.logs = ""
@@ -181,7 +181,9 @@ def test_many_clients_at_once_are_all_answered_and_the_excess_refused(daemon):
         served, refused = 0, 0
         for i, f in enumerate(files):
             first = json.loads(f.readline())
-            if first == {"id": None, "ok": False, "error": "too many clients (16)"}:
+            if first.get("error") == "faults: too many clients (16): this reserved connection may only " \
+                                     "disable or quick-stop":
+                assert first["id"] == i and f.readline() == b""  # its one request answered, then closed
                 refused += 1
                 continue
             second = json.loads(f.readline())

@@ -2,9 +2,13 @@
 
 Non-blocking and single-threaded (one selector), so no client can stall another, the
 service, or (through it) the loop: a line is bounded (an over-long one is answered with an
-error and skipped to its newline), a client that does not read its replies is dropped, a
-half-closed client gets its answers before the connection closes, and clients beyond
-daemon.max_clients are told so and closed. The socket file is bound under a umask, so it
+error and skipped to its newline), a line must be complete within daemon.line_timeout of
+its first byte and a silent connection is closed after daemon.idle_timeout, a client that
+does not read its replies is dropped, and a half-closed client gets its answers before the
+connection closes. Beyond daemon.max_clients, daemon.reserved_clients more places are kept
+for a local stop: such a connection may only disable or quick-stop, once, and a newer one
+takes the place of the oldest that has not sent a whole line, so a flood of idle or
+half-written connections cannot keep a stop out. Beyond that, clients are told and closed. The socket file is bound under a umask, so it
 never exists with more permissions than daemon.mode. Service (service.py) adds what the
 lines mean.
 """
@@ -18,6 +22,7 @@ import selectors
 import signal
 import socket
 import stat
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +43,12 @@ class DaemonConfig:
     group: str = spec("", doc="group to own the socket (empty: the service's own group)")
     max_line: int = spec(65536, ge=256, le=16 << 20, unit="B", doc="longest request line")
     max_clients: int = spec(64, ge=1, le=4096, doc="connections served at once; more are refused")
+    reserved_clients: int = spec(4, ge=1, le=64, doc="connections beyond max_clients kept for a local stop: "
+                                                     "they may only disable or quick-stop")
+    idle_timeout: float = spec(60.0, gt=0, le=86400.0, unit="s",
+                               doc="a connection with nothing sent, pending or unread this long is closed")
+    line_timeout: float = spec(5.0, gt=0, le=600.0, unit="s",
+                               doc="a request line must be complete this long after its first byte")
     reply_timeout: float = spec(2.0, gt=0, le=600.0, unit="s", doc="wait for the loop's answer")
     token_file: str = spec("", doc="the browser view's command token, new at each start, mode 0640 "
                                    "(pneuservo.view.token); empty: beside the socket, NAME.token")
@@ -112,16 +123,29 @@ def error_line(message: str) -> bytes:
     return json.dumps({"id": None, "ok": False, "error": message}).encode() + b"\n"
 
 
-class Client:
-    """One connection: a bounded input line buffer and an output buffer flushed as it drains."""
+STOP_COMMANDS = frozenset({"disable", "quick-stop"})  # what a reserved connection may send
 
-    def __init__(self, sock: socket.socket, max_line: int) -> None:
+
+class Client:
+    """One connection: a bounded input line buffer and an output buffer flushed as it drains.
+
+    ``stop_only``: it holds one of the reserved places (every ordinary one was taken): it may
+    send disable or quick-stop, is closed after its first answer, and gives its place up to a
+    newer connection if it has not sent a whole line yet."""
+
+    def __init__(self, sock: socket.socket, max_line: int, now: float, stop_only: bool = False) -> None:
         self.sock, self.max_line = sock, max_line
         self.inbuf, self.out = bytearray(), bytearray()
         self.discarding = False  # inside an over-long line, skipping to its newline
-        self.eof = False  # the client shut down its sending side (half-closed)
+        self.eof = False  # the client shut down its sending side (half-closed), or we stop reading
         self.dead = False
         self.waiting = 0  # its commands the loop has not answered yet
+        self.stop_only = stop_only
+        self.lines_seen = 0
+        self.active = now  # last time it completed a line or had an answer
+        self.line_start = 0.0  # when the first byte of its incomplete line arrived (0: none)
+        self.events = 0  # what it is registered for in the selector (0: not registered)
+        self.unread = False  # dropped for leaving more than OUT_LIMIT of replies unread
 
     def send(self, data: bytes) -> None:
         if self.dead:
@@ -129,6 +153,9 @@ class Client:
         self.out += data
         if len(self.out) > OUT_LIMIT:  # it does not read its replies
             self.dead = True
+            self.unread = True
+            return
+        self.active = time.monotonic()
         self.flush()
 
     def flush(self) -> None:
@@ -142,7 +169,7 @@ class Client:
                 return
             del self.out[:n]
 
-    def lines(self) -> list[bytes | None]:
+    def lines(self, now: float) -> list[bytes | None]:
         """Complete request lines; None stands for a line over max_line (skipped whole)."""
         out: list[bytes | None] = []
         while True:
@@ -153,6 +180,13 @@ class Client:
                         out.append(None)
                     self.discarding = True
                     self.inbuf.clear()
+                if not (self.inbuf or self.discarding):
+                    self.line_start = 0.0
+                elif not self.line_start:
+                    self.line_start = now
+                self.lines_seen += len(out)
+                if out:
+                    self.active = now
                 return out
             line = bytes(self.inbuf[:i]).rstrip(b"\r")
             del self.inbuf[:i + 1]
@@ -171,6 +205,9 @@ class SocketServer:
         self.dcfg = dcfg
         self.sel = selectors.DefaultSelector()
         self.clients: dict[socket.socket, Client] = {}
+        # what the protections did, for `ctl status` (and the fault report's attacks)
+        self.counters = dict.fromkeys(("accepted", "reserved", "evicted", "refused", "idle_timeouts",
+                                       "line_timeouts", "too_long", "unread_dropped", "peer_refused"), 0)
         self.listener: socket.socket | None = None
         self.path: Path | None = None
         self._ino = 0
@@ -214,15 +251,43 @@ class SocketServer:
                     self.read(key.data)
                 if mask & selectors.EVENT_WRITE:
                     key.data.flush()
+        self.sweep(time.monotonic())
+        if pending_accept:
+            self.accept()
+
+    def sweep(self, now: float) -> None:
+        """Drop what is finished, dead or timed out; register the rest for what it waits on."""
+        d = self.dcfg
         for c in list(self.clients.values()):
             if c.dead or (c.eof and not c.waiting and not c.out):
                 self.drop(c)
-            else:
-                want = selectors.EVENT_READ | (selectors.EVENT_WRITE if c.out else 0)
-                if self.sel.get_key(c.sock).events != want:
-                    self.sel.modify(c.sock, want, c)
-        if pending_accept:
-            self.accept()
+                continue
+            why = ""
+            if c.line_start and now - c.line_start > d.line_timeout:
+                why, key = f"request line incomplete after {d.line_timeout:g} s", "line_timeouts"
+            elif c.stop_only and not c.lines_seen and now - c.active > d.line_timeout:
+                why, key = f"no request within {d.line_timeout:g} s on a reserved connection", "line_timeouts"
+            elif not (c.waiting or c.out or c.inbuf) and now - c.active > d.idle_timeout:
+                why, key = f"idle for {d.idle_timeout:g} s", "idle_timeouts"
+            if why:
+                self.counters[key] += 1
+                c.send(error_line(f"{why}: connection closed"))
+                self.drop(c)
+                continue
+            self._register(c, (0 if c.eof else selectors.EVENT_READ) | (selectors.EVENT_WRITE if c.out else 0))
+
+    def _register(self, c: Client, want: int) -> None:
+        # An EOF or stop-only client is not read again: left registered for reading, its
+        # readable socket would wake every select at once.
+        if want == c.events:
+            return
+        if not want:
+            self.sel.unregister(c.sock)
+        elif not c.events:
+            self.sel.register(c.sock, want, c)
+        else:
+            self.sel.modify(c.sock, want, c)
+        c.events = want
 
     def accept(self) -> None:
         assert self.listener is not None
@@ -234,15 +299,46 @@ class SocketServer:
             except OSError:  # e.g. EMFILE: leave it queued, try at the next round
                 return
             sock.setblocking(False)
-            if len(self.clients) >= self.dcfg.max_clients:
+            if not self.admit(sock):
+                sock.close()
+                continue
+            stop_only = len(self.clients) - self.reserved_open() >= self.dcfg.max_clients
+            if stop_only and not self.make_room():
+                self.counters["refused"] += 1
                 try:
-                    sock.send(error_line(f"too many clients ({self.dcfg.max_clients})"))
+                    sock.send(error_line(f"too many clients ({self.dcfg.max_clients}), "
+                                         f"and every reserved place is busy"))
                 except OSError:
                     pass
                 sock.close()
                 continue
-            c = self.clients[sock] = Client(sock, self.dcfg.max_line)
-            self.sel.register(sock, selectors.EVENT_READ, c)
+            self.counters["reserved" if stop_only else "accepted"] += 1
+            c = self.clients[sock] = Client(sock, self.dcfg.max_line, time.monotonic(), stop_only)
+            self._register(c, selectors.EVENT_READ)
+            self.read(c)  # a local stop sends at once: its line is usually here already
+
+    def admit(self, sock: socket.socket) -> bool:
+        """Whether this peer may talk to us at all (server side of SO_PEERCRED)."""
+        return True
+
+    def reserved_open(self) -> int:
+        return sum(1 for c in self.clients.values() if c.stop_only)
+
+    def make_room(self) -> bool:
+        """Whether a reserved place is free, freeing the oldest one that has sent nothing whole
+        when all are held: a flood of connections cannot keep a stop out, since the stop's
+        line is read the moment it is accepted."""
+        held = [c for c in self.clients.values() if c.stop_only]
+        if len(held) < self.dcfg.reserved_clients:
+            return True
+        idle = [c for c in held if not c.lines_seen and not c.waiting]
+        if not idle:
+            return False
+        oldest = min(idle, key=lambda c: c.active)
+        self.counters["evicted"] += 1
+        oldest.send(error_line("reserved place taken by a newer connection: closed"))
+        self.drop(oldest)
+        return True
 
     def read(self, c: Client) -> None:
         if c.eof:
@@ -256,24 +352,25 @@ class SocketServer:
             return
         if not data:
             c.eof = True  # answer what it asked, then close
-            try:
-                self.sel.modify(c.sock, selectors.EVENT_WRITE, c)
-            except (KeyError, ValueError):
-                pass
             data = b"\n" if c.inbuf and not c.discarding else b""  # a last line without newline
         c.inbuf += data
-        for line in c.lines():
+        lines = [line for line in c.lines(time.monotonic()) if line is None or line.strip()]
+        if c.stop_only and lines:
+            del lines[1:]  # a reserved connection's first request is its only one
+            c.eof = True
+        for line in lines:
             if line is None:
+                self.counters["too_long"] += 1
                 c.send(error_line(f"request too long: more than {self.dcfg.max_line} bytes"))
-            elif line.strip():
+            else:
                 self.on_line(c, line)
 
     def drop(self, c: Client) -> None:
+        self.counters["unread_dropped"] += c.unread
         self.clients.pop(c.sock, None)
-        try:
+        if c.events:
             self.sel.unregister(c.sock)
-        except (KeyError, ValueError):
-            pass
+            c.events = 0
         c.sock.close()
 
     def close(self) -> None:

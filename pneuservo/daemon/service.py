@@ -26,6 +26,7 @@ recording and answering what is still pending.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import multiprocessing
 import os
@@ -38,11 +39,13 @@ from pneuservo.config.schema import Config
 from pneuservo.daemon.commands import Command, RequestError, format_reply, parse_request
 from pneuservo.daemon import status
 from pneuservo.daemon.ipc import LoopEnd, ServiceEnd, ServiceError
-from pneuservo.daemon.server import Client, SocketServer, bind_socket
+from pneuservo.daemon.server import STOP_COMMANDS, Client, SocketServer, bind_socket
 from pneuservo.errors import ConfigError
 
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
 STATS_PERIOD = 10.0  # s: the loop_stats log event
+MAX_IN_FLIGHT = 8  # commands in the loop's pipe at once: a stop sent now waits at most 2-3 cycles
+MAX_WAITING = 32  # requests of one connection waiting for the loop; more are refused
 
 
 @dataclasses.dataclass
@@ -65,7 +68,8 @@ class Service(SocketServer):
         super().__init__(cfg.daemon)
         self.end, self.cfg, self.config_path, self.overrides = end, cfg, config_path, tuple(overrides)
         self.log = logs.get_logger("service")
-        self.pending: dict[int, Pending] = {}
+        self.pending: dict[int, Pending] = {}  # in the loop's pipe
+        self.queue: collections.deque[Pending] = collections.deque()  # not sent yet (see forward)
         self.expired: dict[int, Pending] = {}  # timed out: a late answer still updates our view
         self.next_id = 1
         self.writer: Any = None
@@ -84,6 +88,10 @@ class Service(SocketServer):
         except RequestError as exc:
             client.send(format_reply(exc.req_id, False, error=str(exc)))
             return
+        if client.stop_only and cmd.name not in STOP_COMMANDS:
+            client.send(format_reply(req_id, False, error=f"{cmd.name}: too many clients ({self.dcfg.max_clients}): "
+                                                          f"this reserved connection may only disable or quick-stop"))
+            return
         if cmd.name == "status":
             self.reply_status(client, req_id)
         elif cmd.name == "record":
@@ -95,16 +103,39 @@ class Service(SocketServer):
             self.forward(client, req_id, cmd)
 
     def forward(self, client: Client | None, client_id: Any, cmd: Command) -> None:
-        if self.term_at:
+        """Send a command to the loop: a stop at once, the others through a queue that keeps at
+        most MAX_IN_FLIGHT of them in the loop's pipe, so a stop never waits behind a flood
+        (the loop takes MAX_COMMANDS a cycle)."""
+        if self.term_at and cmd.name not in STOP_COMMANDS:
             self.answer(client, client_id, False, error=f"{cmd.name}: the daemon is stopping")
             return
-        iid, self.next_id = self.next_id, self.next_id + 1
-        if not self.end.send_command(iid, cmd):
-            self.answer(client, client_id, False, error=f"{cmd.name}: the loop is not taking commands")
+        if client is not None and client.waiting >= MAX_WAITING:
+            self.answer(client, client_id, False,
+                        error=f"{cmd.name}: more than {MAX_WAITING} requests of this connection are waiting")
             return
-        self.pending[iid] = Pending(client, client_id, cmd, time.monotonic() + self.dcfg.reply_timeout)
+        p = Pending(client, client_id, cmd, time.monotonic() + self.dcfg.reply_timeout)
         if client is not None:
             client.waiting += 1
+        if cmd.name in STOP_COMMANDS:
+            self.queue.appendleft(p)
+            self.send_queued(force=1)
+        else:
+            self.queue.append(p)
+            self.send_queued()
+
+    def send_queued(self, force: int = 0) -> None:
+        """Move queued commands into the loop's pipe while fewer than MAX_IN_FLIGHT are in it;
+        the first ``force`` (a stop at the head) go regardless."""
+        while self.queue and (force > 0 or len(self.pending) < MAX_IN_FLIGHT):
+            force -= 1
+            p = self.queue.popleft()
+            iid, self.next_id = self.next_id, self.next_id + 1
+            if not self.end.send_command(iid, p.cmd):
+                if p.client is not None:
+                    p.client.waiting -= 1
+                self.answer(p.client, p.client_id, False, error=f"{p.cmd.name}: the loop is not taking commands")
+                continue
+            self.pending[iid] = p
 
     def answer(self, client: Client | None, client_id: Any, ok: bool, result: Any = None,
                error: str = "") -> None:
@@ -131,8 +162,15 @@ class Service(SocketServer):
             self.cfg = dataclasses.replace(self.cfg, controller=controller)
         if not late:
             self.answer(p.client, p.client_id, ok, result, error)
+        self.send_queued()
 
     def expire(self, now: float) -> None:
+        while self.queue and self.queue[0].deadline <= now and self.queue[0].cmd.name not in STOP_COMMANDS:
+            p = self.queue.popleft()  # queued in order: the head is the oldest
+            if p.client is not None:
+                p.client.waiting -= 1
+            self.answer(p.client, p.client_id, False,
+                        error=f"{p.cmd.name}: no answer from the loop within {self.dcfg.reply_timeout:g} s")
         for iid in [i for i, p in self.pending.items() if p.deadline <= now]:
             p = self.expired[iid] = self.pending.pop(iid)
             if len(self.expired) > 1000:  # a loop that never answers: forget the oldest
@@ -150,7 +188,8 @@ class Service(SocketServer):
         if isinstance(st, tuple):  # the loop's raw snapshot (a dict: a test's own status)
             st = status.build(st, self.end.stats)
         extra = {"age": time.monotonic() - self.end.status_time,
-                 "service": {"clients": len(self.clients), "pending": len(self.pending),
+                 "service": {"clients": len(self.clients), "pending": len(self.pending), "queued": len(self.queue),
+                             "connections": {"reserved_open": self.reserved_open(), **self.counters},
                              "recording": str(self.writer.path) if self.writer is not None else None,
                  "telemetry": self.end.ring_name, "token_file": str(self.token_file or "")}}
         client.send(format_reply(req_id, True, {**st, **extra}))
@@ -278,8 +317,9 @@ class Service(SocketServer):
         while True:
             now = time.monotonic()
             timeout = 0.05 if (self.writer is not None or self.end.pending) else 0.5
-            if self.pending:
-                timeout = max(0.0, min(timeout, min(p.deadline for p in self.pending.values()) - now))
+            if self.pending or self.queue:
+                first = min(p.deadline for p in (*self.pending.values(), *self.queue))
+                timeout = max(0.0, min(timeout, first - now))
             self.serve(timeout, self.end.read_fds())
             self.end.flush()
             self.on_loop(self.end.receive())
@@ -297,6 +337,9 @@ class Service(SocketServer):
 
     def finish(self) -> int:
         self.on_loop(self.end.receive())
+        while self.queue:
+            q = self.queue.popleft()
+            self.answer(q.client, q.client_id, False, error=f"{q.cmd.name}: the loop stopped")
         for iid in list(self.pending):
             self.on_reply(iid, False, None, f"{self.pending[iid].cmd.name}: the loop stopped")
         if self.writer is not None:
