@@ -189,7 +189,8 @@ class Bench:
         c3 = clock()
         self.ring.push(self.t, out.x_ref, s.x, out.x1, out.x2, out.x3, out.u, 0.0, 0.0, s.p1, s.p2,
                        float(out.state is out.state.ENABLED), float(out.fault), 0.0, (c1 - c0) * 1e-9,
-                       (c2 - c1) * 1e-9, (c3 - c2) * 1e-9, 0.0)
+                       (c2 - c1) * 1e-9, (c3 - c2) * 1e-9, 0.0, out.th1, out.th2, out.th3, out.d0, out.beta,
+                       out.D, float(out.valve_switchings))
         c4 = clock()
         self.dsp_out()
         return c1 - c0, c2 - c1, c3 - c2, c4 - c3

@@ -46,10 +46,27 @@ class RegulatorConfig:
 
 @dataclass(frozen=True)
 class ValveConfig:
-    """5/2 valve: the position it takes when safe, and the hysteresis of u around 0."""
+    """5/2 valve: its safe position and its switching rule (control.md section 1,
+    pneuservo/actuation.py): hysteresis of u around 0, minimum dwell between switchings (never
+    below the spool's switching time), and the band of |S1| in which it holds its side at rest.
+
+    Defaults (measured on the nonlinear plant, MDSC, docs/control.md section 1): h = 10 kPa,
+    above the several kPa that 10 um of position noise makes of u at k = 100 /s, tau = 2 ms;
+    a dwell of the 5 ms spool time (10 ms and more destabilise the loop: the law cannot reverse
+    the force for that long); a 50 um hold band, the steady-state error the loop is asked for
+    (a wider band lets the error sit there).
+    """
 
     safe: Literal["A", "B"] = "B"
-    hysteresis: float = spec(2000.0, ge=0, unit="Pa")
+    hysteresis: float = spec(10000.0, ge=0, unit="Pa", doc="full width of the band of u around 0")
+    dwell: float = spec(0.005, ge=0, unit="s", doc="minimum time between two switchings")
+    spool_time: float = spec(0.005, ge=0, unit="s", doc="the spool's switching time (data sheet)")
+    hold_band: float = spec(5e-5, ge=0, unit="m", doc="|S1| inside which the valve holds its side at rest; 0 = never")
+
+    def check(self) -> None:
+        if self.dwell < self.spool_time:
+            raise Invalid("dwell", f"{self.dwell:g} s is below the spool time {self.spool_time:g} s: "
+                          "the valve could be asked to switch before it has moved")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,10 @@ class Metrics:
     overshoot: the peak beyond the final reference, as a fraction of the reference's change.
     settling_time: the last time |x - x_ref_final| left the 2 % band of the change.
     steady_state_error: mean |e| over the last 10 % of the run.
-    effort: RMS of u [Pa]. valve_switchings: valve position changes (hysteresis as the HAL's).
+    effort: RMS of u [Pa]. valve_switchings: valve position changes (hysteresis as the HAL's,
+    replayed on the applied u, which gives the control path's count exactly).
+    switchings_per_s: the switchings inside the RMS window per second of it (at rest after
+    settling, when eval_from is past the settling).
     """
 
     rms_error: float
@@ -29,6 +32,7 @@ class Metrics:
     steady_state_error: float
     effort: float
     valve_switchings: int
+    switchings_per_s: float
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -48,12 +52,17 @@ def valve_switchings(u: np.ndarray, hysteresis: float) -> int:
 def compute(t: np.ndarray, x_ref: np.ndarray, x: np.ndarray, u: np.ndarray,
             eval_from: float | None = None, hysteresis: float = 2000.0) -> Metrics:
     e = x_ref - x
-    if not np.all(np.isfinite(e)):
-        nan = math.nan
-        return Metrics(nan, nan, None, None, nan, nan, valve_switchings(np.nan_to_num(u), hysteresis))
     t_end = t[-1]
     start = t_end / 2 if eval_from is None else eval_from
     win = t >= start - 1e-12
+    u0 = np.nan_to_num(u)
+    switchings = valve_switchings(u0, hysteresis)
+    i0 = int(np.argmax(win)) if win.any() else len(t) - 1
+    span = t_end - t[i0]
+    rate = (switchings - valve_switchings(u0[:i0 + 1], hysteresis)) / span if span > 0 else 0.0
+    if not np.all(np.isfinite(e)):
+        nan = math.nan
+        return Metrics(nan, nan, None, None, nan, nan, switchings, rate)
     tail = t >= t[0] + 0.9 * (t_end - t[0]) - 1e-12
     overshoot = settling = None
     settled_from = t >= t[0] + 0.7 * (t_end - t[0])
@@ -79,5 +88,6 @@ def compute(t: np.ndarray, x_ref: np.ndarray, x: np.ndarray, u: np.ndarray,
         settling_time=settling,
         steady_state_error=float(np.mean(np.abs(e[tail]))),
         effort=float(np.sqrt(np.mean(u**2))),
-        valve_switchings=valve_switchings(u, hysteresis),
+        valve_switchings=switchings,
+        switchings_per_s=float(rate),
     )

@@ -11,6 +11,11 @@ Feedback:
   Fig. 6 puts noise on the position feedback.
 - ``estimated``: the estimator (control.md section 5) gives x1, x2, x3 from the measured
   position (and the chamber pressures, on the nonlinear plant), driven by the last u.
+
+On the nonlinear plant the valve's switching rule (pneuservo.actuation, rig.valve) sits between
+the law and the plant as it does in the daemon: hysteresis, dwell and holding at rest (the
+reference at rest and |S1| inside rig.valve.hold_band for drive.dwell). ``u`` is the command
+applied, ``valve`` the valve position (+1 A, -1 B; 0 on the linear plant, which has none).
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from typing import Literal
 
 import numpy as np
 
+from hal.messages import Valve
+from pneuservo.actuation import Holding, ValveSelector
 from pneuservo.config.schema import Config
 from pneuservo.control import make_controller
 from pneuservo.control.base import Reference
@@ -29,7 +36,7 @@ from pneuservo.plant import make_plant
 from pneuservo import trajectory
 
 Feedback = Literal["ideal", "estimated"]
-COLUMNS = ("t", "x_ref", "x", "u", "e", "x_true", "v", "a", "x1_fb", "x2_fb", "x3_fb", "Fw", "p1", "p2")
+COLUMNS = ("t", "x_ref", "x", "u", "e", "x_true", "v", "a", "x1_fb", "x2_fb", "x3_fb", "Fw", "p1", "p2", "valve")
 
 
 @dataclass(frozen=True)
@@ -86,6 +93,10 @@ def run(cfg: Config, scenario: Scenario) -> Run:
     plant.reset()
     x0 = plant.x_start
     ctrl = make_controller(cfg, scenario.controller, dt)
+    ctrl.origin = x0
+    vc = cfg.rig.valve
+    valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell) if scenario.plant == "nonlinear" else None
+    holding = Holding(vc.hold_band, cfg.drive.dwell)
     est = make_estimator(cfg) if scenario.feedback == "estimated" else None
     ref_traj = trajectory.parse(scenario.trajectory)
     dist = trajectory.parse(scenario.disturbance) if scenario.disturbance else None
@@ -111,7 +122,13 @@ def run(cfg: Config, scenario: Scenario) -> Run:
         if k == 0:
             ctrl.reset(x1, x2, x3, ref, 0.0)
         u = ctrl.update(t, dt, x1, x2, x3, ref)
-        row = (t, ref.x, y, u, ref.x - y, xt - x0, v, a, x1, x2, x3, Fw, m.p1, m.p2)
+        side = 0.0
+        if valve is not None:
+            hold = holding.update(dt, x1 - ref.x, ref.v == 0.0)
+            u = valve.apply(u, dt, hold)
+            ctrl.applied(u)
+            side = 1.0 if valve.valve == Valve.A else -1.0
+        row = (t, ref.x, y, u, ref.x - y, xt - x0, v, a, x1, x2, x3, Fw, m.p1, m.p2, side)
         for name, value in zip(COLUMNS, row):
             out[name][k] = value
         s = ctrl.signals()

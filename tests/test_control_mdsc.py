@@ -22,7 +22,7 @@ from pneuservo.plant.linear import LinearPlant
 from test_control_dsc import COEFFS, DT, LIMITS, closed_loop, rms_second_half, sine, step
 
 FW = lambda t: 5.0 + 5.0 * math.sin(5 * math.pi * t)  # noqa: E731  (N, the paper's Fig. 5)
-NO_ADAPTATION = MDSCGains(k3=DSCGains().k3, gamma_theta=(0.0, 0.0, 0.0), gamma_beta=0.0, gamma_D=0.0)
+NO_ADAPTATION = MDSCGains(k3=DSCGains().k3, gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, gamma_beta=0.0, gamma_D=0.0)
 
 
 def mdsc(gains: MDSCGains | None = None) -> MDSC:
@@ -46,7 +46,7 @@ def test_5hz_sine_with_k1_40pc_low_mdsc_error_below_0p5_dsc():
     dsc_rms = rms_second_half(closed_loop(DSC(COEFFS, DSCGains(), LIMITS), sine(5.0), plant=plant)[0])
     mdsc_rms = rms_second_half(closed_loop(mdsc(), sine(5.0), plant=plant)[0])
     assert mdsc_rms <= 0.5 * dsc_rms
-    assert mdsc_rms <= 0.25 * dsc_rms  # measured 1.39 mm against 7.43 mm: 0.187
+    assert mdsc_rms <= 0.35 * dsc_rms  # measured 2.09 mm against 7.43 mm: 0.28 (0.187 before d0^, which trades against beta^ here)
 
 
 def test_nominal_sine_tracking_is_kept():
@@ -62,6 +62,7 @@ def test_reduces_to_dsc_without_adaptation():
     assert np.allclose(u_m, u_d, rtol=1e-12, atol=1e-6)
     assert ctrl.beta == COEFFS.A / COEFFS.K1 and ctrl.D == 0.0
     assert (ctrl.th1, ctrl.th2, ctrl.th3) == (0.0, -COEFFS.C / COEFFS.A, -COEFFS.B / COEFFS.A)
+    assert ctrl.d0 == 0.0
 
 
 def test_bumpless_enable_like_dsc():
@@ -98,7 +99,7 @@ def test_projection_holds_under_a_hostile_run():
 
 
 def test_beta_stops_winding_up_under_saturation():
-    g = dataclasses.replace(MDSCGains(), gamma_beta=1e-3, gamma_theta=(0.0, 0.0, 0.0), gamma_D=0.0)
+    g = dataclasses.replace(MDSCGains(), gamma_beta=1e-3, gamma_theta=(0.0, 0.0, 0.0), gamma_D=0.0, gamma_0=0.0)
     ctrl = mdsc(g)
     # A blocked piston 0.2 m behind the reference: ubar = k3 2000 m/s^3 > 0 and S3 = -2000 m/s^2,
     # so beta^' = -g ubar S3 > 0 would raise the saturated u further.
@@ -111,19 +112,23 @@ def test_beta_stops_winding_up_under_saturation():
     # Unsaturated, the same law adapts.
     wide = MDSC(COEFFS, dataclasses.replace(g, gamma_beta=1e-7), OutputLimits(-1e9, 1e9))
     wide.reset(0.0, 0.0, 0.0, Reference(0.2))
-    wide.update(0.0, DT, 0.0, 0.0, 0.0, Reference(0.2))
+    wide.applied(wide.update(0.0, DT, 0.0, 0.0, 0.0, Reference(0.2)))
     assert wide.beta == pytest.approx(beta0 + DT * 1e-7 * g.k3 * 2000 * 2000, rel=1e-9)
 
 
 def test_adaptation_is_the_euler_step_of_the_laws():
     g = MDSCGains(gamma_theta=(3.0, 2.0, 1.0), eta_theta=(0.1, 0.2, 0.3), gamma_beta=1e-6, eta_beta=0.5,
-                  gamma_D=10.0, eta_D=0.1)
+                  gamma_D=10.0, eta_D=0.1, gamma_0=7.0, eta_0=0.5, d00=2.0)
     ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+    ctrl.origin = 0.1  # enabled at 0.1 m: the regressor is the absolute position
     ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
     x = (0.001, 0.02, 0.5)
-    ctrl.update(0.0, DT, *x, Reference(0.002, 0.01))
+    u = ctrl.update(0.0, DT, *x, Reference(0.002, 0.01))
+    assert ctrl.th1 == 0.0 and ctrl.d0 == 2.0  # adapted once the applied u is known
+    ctrl.applied(u)
     S3, ubar, th0 = ctrl.S3, ctrl.ubar, ctrl.th0
-    assert ctrl.th1 == pytest.approx(th0[0] + DT * 3.0 * x[0] * S3, rel=1e-12)
+    assert ctrl.d0 == pytest.approx(2.0 + DT * 7.0 * S3, rel=1e-12)
+    assert ctrl.th1 == pytest.approx(th0[0] + DT * 3.0 * (0.1 + x[0]) * S3, rel=1e-12)
     assert ctrl.th2 == pytest.approx(th0[1] + DT * 2.0 * x[1] * S3, rel=1e-12)
     assert ctrl.th3 == pytest.approx(th0[2] + DT * 1.0 * x[2] * S3, rel=1e-12)
     assert ctrl.beta == pytest.approx(COEFFS.A / COEFFS.K1 - DT * 1e-6 * ubar * S3, rel=1e-12)
@@ -134,14 +139,14 @@ def test_signals_expose_the_estimates():
     ctrl = mdsc()
     closed_loop(ctrl, step(0.05), 0.3, Fw=FW)
     sig = ctrl.signals()
-    for name in ("S1", "S2", "S3", "x2d", "x3d", "th1", "th2", "th3", "beta", "D", "ubar"):
+    for name in ("S1", "S2", "S3", "x2d", "x3d", "th1", "th2", "th3", "d0", "beta", "D", "ubar"):
         assert math.isfinite(sig[name])
-    assert sig["th1"] < 0  # it learnt the load: d = -K2 Fw / A < 0 at x1 > 0
+    assert sig["d0"] < 0  # it learnt the load: x3' = ... + d0 with d0 = -K2 Fw / A < 0
     assert sig["D"] > 0
     ctrl.reset(0.05, 0.0, 0.0, Reference(0.05))
-    assert ctrl.th1 == sig["th1"]  # a re-enable keeps what was learnt
+    assert ctrl.d0 == sig["d0"]  # a re-enable keeps what was learnt
     ctrl.reset_estimates()
-    assert (ctrl.th1, ctrl.beta, ctrl.D) == (0.0, COEFFS.A / COEFFS.K1, 0.0)
+    assert (ctrl.th1, ctrl.d0, ctrl.beta, ctrl.D) == (0.0, 0.0, COEFFS.A / COEFFS.K1, 0.0)
 
 
 def test_gains_check_refuses_a_bad_beta_range():

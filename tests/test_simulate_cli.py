@@ -25,9 +25,9 @@ def test_simulate_writes_csv_png_and_json(tmp_path):
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     assert set(m) >= {"rms_error", "max_error", "overshoot", "settling_time", "steady_state_error", "effort",
-                      "valve_switchings"}
+                      "valve_switchings", "switchings_per_s"}
     header = csv.read_text().splitlines()[0].split(",")
-    assert header[:4] == ["t", "x_ref", "x", "u"]
+    assert header[:4] == ["t", "x_ref", "x", "u"] and "valve" in header
     data = np.loadtxt(csv, delimiter=",", skiprows=1)
     assert data.shape[0] == 1001
     assert data[-1, 0] == pytest.approx(1.0)

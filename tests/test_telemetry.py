@@ -279,7 +279,7 @@ def test_100k_records_cross_a_process_boundary_none_lost(tmp_path):
 
 def test_config_section_refuses_bad_values_with_the_key_path():
     assert config_mod.load(None, []).telemetry.ring_capacity == 16384
-    with pytest.raises(ConfigError, match=r"telemetry\.rotate_bytes: must be 0 or at least 9728 B"):
+    with pytest.raises(ConfigError, match=rf"telemetry\.rotate_bytes: must be 0 or at least {64 * tel.RECORD.itemsize} B"):
         config_mod.load(None, ["telemetry.rotate_bytes=100"])
     with pytest.raises(ConfigError, match=r"telemetry\.flush_interval: must be > 0"):
         config_mod.load(None, ["telemetry.flush_interval=0"])

@@ -37,6 +37,9 @@ class _Limits:
     def clamp(self, u: Array) -> Array:
         return np.minimum(np.maximum(u, self.u_min), self.u_max)
 
+    def applied(self, u: Array) -> None:
+        """Controller.applied: only MDSC's adaptation integrates on the applied u."""
+
 
 class PIDBatch(_Limits):
     """pneuservo.control.pid.PID per column (filtered derivative, conditional integration)."""
@@ -131,15 +134,17 @@ class DSCBatch(_Limits):
 
 
 class MDSCBatch(DSCBatch):
-    """pneuservo.control.mdsc.MDSC per column: adaptive th^, beta^ (projected) and D^ sat(S3/eps),
-    with the scalar law's freeze of every estimate whose change would wind up a saturated u."""
+    """pneuservo.control.mdsc.MDSC per column: adaptive th^, d0^ (projected), beta^ (projected)
+    and D^ sat(S3/eps), with the scalar law's freeze of every estimate whose change would wind
+    up past the applied u, and its deferred adaptation on the u reported by applied()."""
 
     kind = "mdsc"
 
     def __init__(self, coeffs: Sequence[Coefficients], gains: Sequence[MDSCGains],
                  limits: Sequence[OutputLimits], dt: float) -> None:
         super().__init__(coeffs, gains, limits, dt)
-        for name in ("gamma_beta", "eta_beta", "gamma_D", "eta_D", "D_max", "eps"):
+        for name in ("gamma_beta", "eta_beta", "gamma_D", "eta_D", "D_max", "eps",
+                     "gamma_0", "eta_0", "d00", "d0_max"):
             setattr(self, name, stack(gains, name))
         self.g1, self.g2, self.g3 = (np.array([g.gamma_theta[i] for g in gains]) for i in range(3))
         self.e1, self.e2, self.e3 = (np.array([g.eta_theta[i] for g in gains]) for i in range(3))
@@ -147,20 +152,23 @@ class MDSCBatch(DSCBatch):
         self.beta_hi = np.array([g.beta_range[1] for g in gains]) * self.beta0
         self.th0 = (np.zeros_like(self.C_A), -self.C_A, -self.B_A)
         self.th1, self.th2, self.th3 = self.th0
+        self.d0 = self.d00.copy()
         self.beta = self.beta0.copy()
         self.D = np.zeros_like(self.C_A)
+        self.origin = np.zeros_like(self.C_A)
+        self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
         self.sat = np.clip(self.S3 / self.eps, -1.0, 1.0)
-        self.ubar = (-self.k3 * self.S3 - (self.th1 * x1 + self.th2 * x2 + self.th3 * x3)
+        self.ubar = (-self.k3 * self.S3 - (self.th1 * (x1 + self.origin) + self.th2 * x2 + self.th3 * x3) - self.d0
                      + self.x3d_dot - self.D * self.sat)
         self.u_raw = self.beta * self.ubar  # eq 41
         return self.u_raw
 
-    def adapt(self, x1: Array, x2: Array, x3: Array) -> None:
-        """Forward Euler of eq 46 with sigma-modification, projection and the saturation freeze."""
+    def adapt(self, x1: Array, x2: Array, x3: Array, u: Array) -> None:
+        """Forward Euler of eq 46 with sigma-modification, projection and the freeze; u applied."""
         dt, S3 = self.dt, self.S3
-        over = self.u_raw - self.clamp(self.u_raw)
+        over = self.u_raw - u
         dbeta = -self.gamma_beta * (self.ubar * S3 + self.eta_beta * (self.beta - self.beta0)) * dt
         self.beta = np.where(over * dbeta * self.ubar <= 0.0,
                              np.maximum(self.beta_lo, np.minimum(self.beta_hi, self.beta + dbeta)), self.beta)
@@ -168,18 +176,33 @@ class MDSCBatch(DSCBatch):
         d1 = self.g1 * (x1 * S3 - self.e1 * (self.th1 - th01)) * dt
         d2 = self.g2 * (x2 * S3 - self.e2 * (self.th2 - th02)) * dt
         d3 = self.g3 * (x3 * S3 - self.e3 * (self.th3 - th03)) * dt
-        ok = over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3) <= 0.0
+        dd0 = self.gamma_0 * (S3 - self.eta_0 * (self.d0 - self.d00)) * dt
+        ok = over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3 + dd0) <= 0.0
         self.th1 = np.where(ok, self.th1 + d1, self.th1)
         self.th2 = np.where(ok, self.th2 + d2, self.th2)
         self.th3 = np.where(ok, self.th3 + d3, self.th3)
+        self.d0 = np.where(ok, np.clip(self.d0 + dd0, -self.d0_max, self.d0_max), self.d0)
         dD = self.gamma_D * (np.abs(S3) - self.eta_D * self.D) * dt
         self.D = np.where(over * self.beta * -dD * self.sat <= 0.0,
                           np.maximum(0.0, np.minimum(self.D_max, self.D + dD)), self.D)
 
+    def reset(self, x1: Array, x2: Array, x3: Array, xr: Array, vr: Array) -> None:
+        super().reset(x1, x2, x3, xr, vr)
+        self._pending = False
+
     def update(self, x1: Array, x2: Array, x3: Array, xr: Array, vr: Array) -> Array:
+        if self._pending:
+            self.applied(self.u)
         u = super().update(x1, x2, x3, xr, vr)
-        self.adapt(x1, x2, x3)
+        self._x, self._pending = (x1, x2, x3), True
         return u
+
+    def applied(self, u: Array) -> None:
+        """MDSC.applied per column."""
+        if self._pending:
+            self._pending = False
+            x1, x2, x3 = self._x
+            self.adapt(x1 + self.origin, x2, x3, u)
 
 
 def make_batch_controller(kind: str, coeffs: Sequence[Coefficients], gains: Sequence[object],

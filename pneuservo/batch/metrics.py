@@ -29,6 +29,7 @@ class BatchMetrics:
     steady_state_error: Array
     effort: Array
     valve_switchings: Array
+    switchings_per_s: Array
 
     def __len__(self) -> int:
         return int(self.rms_error.shape[0])
@@ -39,7 +40,7 @@ class BatchMetrics:
             return None if math.isnan(a[i]) else float(a[i])
         return Metrics(float(self.rms_error[i]), float(self.max_error[i]), opt(self.overshoot),
                        opt(self.settling_time), float(self.steady_state_error[i]), float(self.effort[i]),
-                       int(self.valve_switchings[i]))
+                       int(self.valve_switchings[i]), float(self.switchings_per_s[i]))
 
     def rows(self) -> list[Metrics]:
         return [self[i] for i in range(len(self))]
@@ -92,6 +93,11 @@ def compute(t: Array, x_ref: Array, x: Array, u: Array, eval_from: float | None 
     after = t[np.minimum(last + 1, n_steps - 1)] - t_start
     settling = np.where(~outside.any(axis=0), 0.0, np.where(last == n_steps - 1, math.inf, after))
     nan = np.full(n_cols, math.nan)
+    u0 = np.nan_to_num(u)
+    switchings = valve_switchings(u0, hysteresis)
+    i0 = int(np.argmax(win)) if win.any() else n_steps - 1
+    span = t_end - t[i0]
+    rate = (switchings - valve_switchings(u0[:i0 + 1], hysteresis)) / span if span > 0 else np.zeros(n_cols)
     return BatchMetrics(
         rms_error=np.where(bad, nan, rms),
         max_error=np.where(bad, nan, max_error),
@@ -99,5 +105,6 @@ def compute(t: Array, x_ref: Array, x: Array, u: Array, eval_from: float | None 
         settling_time=np.where(is_step, settling, nan),
         steady_state_error=np.where(bad, nan, sse),
         effort=np.where(bad, nan, effort),
-        valve_switchings=valve_switchings(np.nan_to_num(u), hysteresis),
+        valve_switchings=switchings,
+        switchings_per_s=rate,
     )

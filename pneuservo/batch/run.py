@@ -23,6 +23,7 @@ from typing import Any, get_type_hints
 import numpy as np
 
 from pneuservo import trajectory
+from pneuservo.actuation import ValveSelectorBatch
 from pneuservo.batch.controllers import make_batch_controller
 from pneuservo.batch.estimators import make_batch_estimator
 from pneuservo.batch.metrics import BatchMetrics, compute
@@ -225,6 +226,13 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
     coeffs = _cached(lambda c: c.plant_model, lambda c: c.plant_model.resolved(), cfgs)
     ctrl = make_batch_controller(kind, coeffs, [c.controller.gains(kind) for c in cfgs],
                                  [c.controller.limits for c in cfgs], dt)
+    if hasattr(ctrl, "origin"):
+        ctrl.origin = np.asarray(x0, float) * np.ones(N)
+    valve = None
+    if s0.plant == "nonlinear":  # sim.run's valve rule, per column
+        vcs = [c.rig.valve for c in cfgs]
+        valve = ValveSelectorBatch([v.hysteresis for v in vcs], [v.dwell for v in vcs], [v.hold_band for v in vcs],
+                                   [c.drive.dwell for c in cfgs], N)
     est = None
     if s0.feedback == "estimated":
         ekind = estimator_kind(cfgs[0])
@@ -258,8 +266,11 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
         if k == 0:
             ctrl.reset(x1, x2, x3, xr, vr)
         u = ctrl.update(x1, x2, x3, xr, vr)
+        if valve is not None:
+            u = valve.apply(u, dt, x1 - xr, vr == 0.0)
+            ctrl.applied(u)
         if out:
-            _record(out, k, plant, x0, y, u, x1, x2, x3, p1, p2)
+            _record(out, k, plant, x0, y, u, x1, x2, x3, p1, p2, valve)
         plant.step(u, Fw)
     data: dict[str, np.ndarray] = {}
     for name in record:
@@ -276,7 +287,7 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
 
 def _record(out: dict[str, np.ndarray], k: int, plant: LinearBatch | NonlinearBatch, x0: np.ndarray,
             y: np.ndarray, u: np.ndarray, x1: np.ndarray, x2: np.ndarray, x3: np.ndarray,
-            p1: np.ndarray | None, p2: np.ndarray | None) -> None:
+            p1: np.ndarray | None, p2: np.ndarray | None, valve: ValveSelectorBatch | None) -> None:
     """One row of the recorded signals, as pneuservo.sim.run records them (before the step)."""
     for name, row in out.items():
         if name == "x":
@@ -294,3 +305,5 @@ def _record(out: dict[str, np.ndarray], k: int, plant: LinearBatch | NonlinearBa
         elif name in ("p1", "p2"):
             p = p1 if name == "p1" else p2
             row[k] = np.nan if p is None else p
+        elif name == "valve":
+            row[k] = 0.0 if valve is None else np.where(valve.valve_a, 1.0, -1.0)

@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the raw JSON reply")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout (default 5 s)")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
-    for name in ("status", "enable", "disable", "quick-stop", "reset-fault", "faults", "reload"):
+    for name in ("status", "enable", "disable", "quick-stop", "reset-fault", "reset-estimates", "faults", "reload"):
         sub.add_parser(name, help=COMMANDS[name].doc)
     move = sub.add_parser("move", help=COMMANDS["move"].doc)
     move.add_argument("position", type=float, help="target [m], absolute")

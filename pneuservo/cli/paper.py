@@ -136,8 +136,8 @@ def write_report(out: Path, results: dict, claims: list[paper.Claim], spread: li
     for fig in paper.FIGURES:
         lines += ["", f"## {fig.title}", "", f"![{fig.key}]({fig.key}.png)", "",
                   "| case | plant | feedback | controller | RMS [mm] | max [mm] | overshoot [%] | settling [s] "
-                  "| steady-state [mm] | effort [bar] | valve switchings |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| steady-state [mm] | effort [bar] | valve switchings | switchings/s |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for case in fig.cases:
             for plant in paper.PLANTS:
                 for fb in paper.FEEDBACKS:
@@ -147,7 +147,7 @@ def write_report(out: Path, results: dict, claims: list[paper.Claim], spread: li
                             f"| {case.label} | {plant} | {fb} | {ctrl.upper()} | {fmt(m['rms_error'], 1e3)} "
                             f"| {fmt(m['max_error'], 1e3)} | {fmt(m['overshoot'], 100, 2)} "
                             f"| {fmt(m['settling_time'])} | {fmt(m['steady_state_error'], 1e3, 4)} "
-                            f"| {fmt(m['effort'], 1e-5)} | {m['valve_switchings']} |")
+                            f"| {fmt(m['effort'], 1e-5)} | {m['valve_switchings']} | {fmt(m['switchings_per_s'], 1.0, 1)} |")
     (out / "report.md").write_text("\n".join(lines) + "\n")
 
 

@@ -126,4 +126,6 @@ def format_metric(key: str, value) -> str:
         return f"{value:.3f} s"
     if key == "effort":
         return f"{value / 1e5:.3f} bar RMS"
+    if key == "switchings_per_s":
+        return f"{value:.1f} /s"
     return str(value)

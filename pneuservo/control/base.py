@@ -46,6 +46,7 @@ class Controller(ABC):
     """
 
     kind: ClassVar[str]
+    origin: float = 0.0  # absolute position [m] of x1 = 0 (x1 is relative to the enable position)
 
     def __init__(self, limits: OutputLimits) -> None:
         self.limits = limits
@@ -57,6 +58,10 @@ class Controller(ABC):
     @abstractmethod
     def update(self, t: float, dt: float, x1: float, x2: float, x3: float, ref: Reference) -> float:
         """One control period: return u [Pa gauge], already saturated."""
+
+    def applied(self, u: float) -> None:
+        """The command the rig actually got this period (after the valve logic): a law that
+        integrates (MDSC's adaptation) integrates on it, not on the u it asked for."""
 
     @abstractmethod
     def signals(self) -> dict[str, float]:

@@ -3,21 +3,28 @@
 The surfaces and filters are DSC's (this class reuses its S1/S2/S3 steps); only the last
 step changes. Model x3' = th1 x1 + th2 x2 + th3 x3 + lambda u + d, |d| <= D:
 
-    ubar = -k3 S3 - (th1^ x1 + th2^ x2 + th3^ x3) + x3d' - D^ sat(S3/eps)
+    ubar = -k3 S3 - (th1^ x1 + th2^ x2 + th3^ x3) - d0^ + x3d' - D^ sat(S3/eps)
     u    = beta^ ubar                                           (eq 41: lambda u = ubar + lambda beta~ ubar)
     thi^' =  g_i (xi S3 - eta_i (thi^ - thi0))                  th0 = (0, -C/A, -B/A)
+    d0^'  =  g_0 (S3 - eta_0 (d0^ - d00))                       (control.md 4.1, the bias)
     beta^' = -g_b (ubar S3 + eta_b (beta^ - beta0))             beta0 = A/K1
     D^'    =  g_D (|S3| - eta_D D^)                             (eq 46, sigma-modification)
 
-beta^ is projected into beta_range (factors of beta0) and D^ into [0, D_max]. The paper's
-proof uses sign(S3) and leaks toward zero; control.md (followed here) uses the boundary
-layer sat(S3/eps) and leaks toward the nominal values, which keeps the estimates bounded
-under sensor noise. x1 is the position in the controller's frame (relative to the start),
-so th1^ x1 is the adaptive term that removes a constant load at a held position.
+beta^ is projected into beta_range (factors of beta0), d0^ into [-d0_max, d0_max] and D^
+into [0, D_max]. The paper's proof uses sign(S3) and leaks toward zero; control.md (followed
+here) uses the boundary layer sat(S3/eps) and leaks toward the nominal values, which keeps
+the estimates bounded under sensor noise. A constant load is d0^'s, with a constant
+regressor: it means the same wherever the drive was enabled. x1 in th1^ x1 is the absolute
+position (``origin`` + the x1 the caller passes, which is relative to the enable position),
+and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
+drive was enabled (docs/control.md section 4.2).
 
 The estimates are integrated by forward Euler over the period dt, after u is computed
-(u at sample k uses the estimates of sample k). Under output saturation the estimates
-that would wind up are frozen: beta^ stops when its change would push u = beta^ ubar
+(u at sample k uses the estimates of sample k), with the command actually applied: the
+caller reports it with ``applied(u)`` (the valve may hold it at 0 on its current side,
+control.md section 1); without that report the next update() adapts on the saturated u.
+Where the applied u falls short of the wished one the estimates that would wind up are
+frozen: beta^ stops when its change would push u = beta^ ubar
 further past the limit, and th^ and D^ stop while u is saturated and
 their change would make ubar push further past it: S3 then grows because the actuator
 is at its limit, not because the model is wrong, and adapting on it only stores error
@@ -47,9 +54,12 @@ class MDSCGains(DSCGains):
     the linear plant (tests/test_control_mdsc.py: a 5 cm step under Fw = 5 + 5 sin(5 pi t) N,
     a 5 Hz sine with the plant's K1 40 % low) and checked on the nonlinear plant with
     estimated states (50 mm step: overshoot 0.3-1.1 %, settling 0.08-0.09 s over seeds 0-4;
-    the gains before that check overshot 5 %). th1^ carries a steady load at a held
-    position (x1 is relative to the start), beta^ a control-gain error, D^ sat(S3/eps) the
-    rest. th2^ and th3^ do not adapt by default: on a sine they trade against beta^ and
+    the gains before that check overshot 5 %). d0^ carries a steady load anywhere in the
+    stroke (its leakage rate g_0 eta_0 is th1^'s old 8 /s, its gain that of th1^ x1 at 50 mm
+    from the origin, g_0 = g_1 x1^2), beta^ a control-gain error, D^ sat(S3/eps) the rest.
+    th1 is left out: with x1 measured from wherever the drive was enabled th1^ x1 was not a
+    load estimate, and it limit-cycled after a re-enable elsewhere. th2^ and th3^ do not
+    adapt by default: on a sine they trade against beta^ and
     made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
     D^ sat(S3/eps) adds up to D_max/eps to k3 near S3 = 0: keep (k3 + D_max/eps) dt below
     1 (here 0.9 at 1 kHz), or the S3 loop overshoots within one period.
@@ -64,8 +74,12 @@ class MDSCGains(DSCGains):
 
     k3: float = spec(150.0, gt=0, unit="1/s", doc="acceleration surface gain")
 
-    gamma_theta: tuple[float, float, float] = spec((4e6, 0.0, 0.0), ge=0, doc="adaptation gains g_1..g_3")
-    eta_theta: tuple[float, float, float] = spec((2e-6, 0.0, 0.0), ge=0, doc="leakage toward th0")
+    gamma_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, doc="adaptation gains g_1..g_3")
+    eta_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, doc="leakage toward th0")
+    gamma_0: float = spec(1e4, ge=0, doc="adaptation gain g_0 of the bias d0^")
+    eta_0: float = spec(8e-4, ge=0, doc="leakage of d0^ toward d00")
+    d00: float = spec(0.0, unit="m/s^3", doc="nominal bias d00 (a known load, -K2 F / A)")
+    d0_max: float = spec(5000.0, gt=0, unit="m/s^3", doc="projection bound of |d0^|")
     gamma_beta: float = spec(2e-5, ge=0, doc="adaptation gain of beta^")
     eta_beta: float = spec(3e3, ge=0, doc="leakage of beta^ toward A/K1")
     beta_range: tuple[float, float] = spec((0.25, 4.0), gt=0, doc="projection of beta^, factors of A/K1")
@@ -80,73 +94,99 @@ class MDSCGains(DSCGains):
             raise Invalid("beta_range", f"must be 0 < min < max (factors of nominal A/K1), got {list(self.beta_range)}")
         if not lo <= 1.0 <= hi:
             raise Invalid("beta_range", f"must contain 1 (the nominal A/K1), got {list(self.beta_range)}")
+        if abs(self.d00) > self.d0_max:
+            raise Invalid("d00", f"must lie inside [-d0_max, d0_max] = [{-self.d0_max}, {self.d0_max}], got {self.d00}")
 
 
 class MDSC(DSC):
-    """DSC's surfaces with adaptive th^, beta^ and a robust term D^ sat(S3/eps).
+    """DSC's surfaces with adaptive th^, d0^, beta^ and a robust term D^ sat(S3/eps).
 
-    reset() is DSC's (filters start at their input); it keeps the estimates, so a
-    re-enable keeps what was learnt. reset_estimates() returns them to nominal.
+    reset() is DSC's (filters start at their input); it keeps the estimates, which mean the
+    same after a re-enable anywhere (absolute coordinates). reset_estimates() returns them
+    to nominal; the drive does that on reset-fault and on `ctl reset-estimates`.
     """
 
     kind = "mdsc"
     gains: MDSCGains
+    ESTIMATES = ("th1", "th2", "th3", "d0", "beta", "D")
 
     def __init__(self, coeffs: Coefficients, gains: MDSCGains, limits: OutputLimits) -> None:
         super().__init__(coeffs, gains, limits)
         self.th0 = (0.0, -self._C_A, -self._B_A)
-        self.th1, self.th2, self.th3 = self.th0
-        self.beta = self._beta0
-        self.D = 0.0
+        self.reset_estimates()
         self.ubar = self.u_raw = self.sat = 0.0
+        self._pending = False
+        self._x = (0.0, 0.0, 0.0)
+        self._dt = 0.0
 
     def law(self, x1: float, x2: float, x3: float) -> float:
         """ubar (control.md section 4) and u = beta^ ubar (eq 41), before saturation."""
         g = self.gains
         s = self.S3 / g.eps
         self.sat = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
-        self.ubar = (-g.k3 * self.S3 - (self.th1 * x1 + self.th2 * x2 + self.th3 * x3)
+        self.ubar = (-g.k3 * self.S3 - (self.th1 * (x1 + self.origin) + self.th2 * x2 + self.th3 * x3) - self.d0
                      + self.x3d_dot - self.D * self.sat)
         self.u_raw = self.beta * self.ubar
         return self.u_raw
 
-    def adapt(self, x1: float, x2: float, x3: float, dt: float) -> None:
-        """One forward-Euler step of the adaptation laws (eq 46 with sigma-modification)."""
+    def adapt(self, x1: float, x2: float, x3: float, dt: float, u: float) -> None:
+        """One forward-Euler step of the adaptation laws (eq 46 with sigma-modification and
+        the bias of section 4.1), u the command actually applied."""
         g = self.gains
         S3 = self.S3
-        over = self.u_raw - self.limits.clamp(self.u_raw)  # > 0 above u_max, < 0 below u_min
-        # beta^ (projected): frozen when its change would push u further past the limit.
+        over = self.u_raw - u  # > 0 where the rig got less than the law asked, < 0 where more
+        # beta^ (projected): frozen when its change would push u further past what is applied.
         dbeta = -g.gamma_beta * (self.ubar * S3 + g.eta_beta * (self.beta - self._beta0)) * dt
         if over * dbeta * self.ubar <= 0.0:
             lo, hi = g.beta_range
             b = self.beta + dbeta
             self.beta = max(lo * self._beta0, min(hi * self._beta0, b))
-        # th^ and D^ move ubar by -dth x and -dD sat(S3/eps); frozen if that winds up.
+        # th^, d0^ and D^ move ubar by -dth x, -dd0 and -dD sat(S3/eps); frozen if that winds up.
         (g1, g2, g3), (e1, e2, e3) = g.gamma_theta, g.eta_theta
         d1 = g1 * (x1 * S3 - e1 * (self.th1 - self.th0[0])) * dt
         d2 = g2 * (x2 * S3 - e2 * (self.th2 - self.th0[1])) * dt
         d3 = g3 * (x3 * S3 - e3 * (self.th3 - self.th0[2])) * dt
-        if over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3) <= 0.0:
+        dd0 = g.gamma_0 * (S3 - g.eta_0 * (self.d0 - g.d00)) * dt
+        if over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3 + dd0) <= 0.0:
             self.th1 += d1
             self.th2 += d2
             self.th3 += d3
+            d0 = self.d0 + dd0
+            self.d0 = -g.d0_max if d0 < -g.d0_max else g.d0_max if d0 > g.d0_max else d0
         dD = g.gamma_D * (abs(S3) - g.eta_D * self.D) * dt
         if over * self.beta * -dD * self.sat <= 0.0:
             self.D = max(0.0, min(g.D_max, self.D + dD))
 
+    def reset(self, x1: float, x2: float, x3: float, ref: Reference, u0: float = 0.0) -> None:
+        super().reset(x1, x2, x3, ref, u0)
+        self._pending = False  # the last period's adaptation belongs to the run that ended
+
     def reset_estimates(self) -> None:
-        """Return th^, beta^ and D^ to their nominal values."""
+        """Return th^, d0^, beta^ and D^ to their nominal values."""
         self.th1, self.th2, self.th3 = self.th0
+        self.d0 = self.gains.d00
         self.beta = self._beta0
         self.D = 0.0
 
+    def estimates(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name in self.ESTIMATES}
+
     def update(self, t: float, dt: float, x1: float, x2: float, x3: float, ref: Reference) -> float:
+        if self._pending:  # the caller did not report the applied u: the saturated one was
+            self.applied(self.u)
         u = super().update(t, dt, x1, x2, x3, ref)
-        self.adapt(x1, x2, x3, dt)
+        self._x, self._dt, self._pending = (x1, x2, x3), dt, True
         return u
+
+    def applied(self, u: float) -> None:
+        """The command the rig got this period: adapt on it (once per update)."""
+        if self._pending:
+            self._pending = False
+            x1, x2, x3 = self._x
+            self.adapt(x1 + self.origin, x2, x3, self._dt, u)
 
     def signals(self) -> dict[str, float]:
         sig = super().signals()
-        sig.update({"th1": self.th1, "th2": self.th2, "th3": self.th3, "beta": self.beta,
-                    "D": self.D, "ubar": self.ubar})
+        sig.update(self.estimates())
+        sig["ubar"] = self.ubar
         return sig

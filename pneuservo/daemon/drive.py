@@ -25,8 +25,9 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from hal.messages import DspState
+from hal.messages import DspState, Valve
 from hal.rig import RigState
+from pneuservo.actuation import Holding, ValveSelector
 from pneuservo.config.typed import Invalid, spec, to_dict
 from pneuservo.control.base import Reference
 from pneuservo.daemon import status
@@ -74,6 +75,15 @@ class DriveOutput:
     state: DriveState = DriveState.INIT
     fault: int = 0
     motion_done: bool = False
+    valve: int = 0  # the valve position the control path chose: +1 A, -1 B
+    valve_switchings: int = 0  # since start-up
+    # MDSC's estimates (NaN under another controller): th^, d0^, beta^, D^ (control.md section 4)
+    th1: float = math.nan
+    th2: float = math.nan
+    th3: float = math.nan
+    d0: float = math.nan
+    beta: float = math.nan
+    D: float = math.nan
 
 
 class Drive:
@@ -104,11 +114,16 @@ class Drive:
         self.x = math.nan  # last valid measured position
         self.x1 = self.x2 = self.x3 = math.nan
         self.u = self.u_raw = 0.0
+        self.u_cmd = 0.0  # the law's clamped and slewed u, before the valve's rule
         self.t = math.nan
         self.tolerance, self.dwell = cfg.drive.tolerance, cfg.drive.dwell
         self._band_since = math.nan
         self._hb: Any = None
         self._hb_t = math.nan
+        vc = cfg.rig.valve
+        self.valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell)  # control.md section 1
+        self.holding = Holding(vc.hold_band, cfg.drive.dwell)
+        self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the rate
 
     # -- the cycle ---------------------------------------------------------------------
 
@@ -168,8 +183,16 @@ class Drive:
             self.state = DriveState.DISABLED
         active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
         self.u_raw = u_raw
-        self.u = sup.clamp_and_slew(u_raw, dt) if active else 0.0
-        if not active:
+        if active:
+            # The valve's rule (hysteresis, dwell, holding at rest), then the law learns the
+            # command actually applied (control.md section 1).
+            u = self.u_cmd = sup.clamp_and_slew(u_raw, dt)
+            g = self.gen
+            at_rest = g.finished and g.mode is not Mode.STOP
+            self.u = self.valve.apply(u, dt, self.holding.update(dt, self.x1 - g.ref.x, at_rest))
+            self.controller.applied(self.u)
+        else:
+            self.u = self.u_cmd = 0.0
             sup.reset_output(0.0)
         return self._output(active)
 
@@ -180,6 +203,13 @@ class Drive:
         o.x1, o.x2, o.x3 = self.x1, self.x2, self.x3
         o.fault = int(self.latched.code) if self.latched is not None else 0
         o.motion_done = active and self._motion_done()
+        o.valve = 1 if self.valve.valve == Valve.A else -1
+        o.valve_switchings = self.valve.switchings
+        c = self.controller
+        if c.kind == "mdsc":
+            o.th1, o.th2, o.th3, o.d0, o.beta, o.D = c.th1, c.th2, c.th3, c.d0, c.beta, c.D
+        else:
+            o.th1 = o.th2 = o.th3 = o.d0 = o.beta = o.D = math.nan
         return o
 
     def _motion_done(self) -> bool:
@@ -269,7 +299,13 @@ class Drive:
         self.gen.hold(x)
         rel = self.rel
         rel.x, rel.v, rel.a, rel.j = 0.0, 0.0, 0.0, 0.0
+        for ctrl in self.controllers.values():
+            ctrl.origin = x  # MDSC's estimates are in absolute coordinates: enable keeps them
         self.controller.reset(0.0, 0.0, 0.0, rel, 0.0)
+        # The valve starts where the rig's is (its safe position while disabled).
+        self.valve.reset(self.rig.last_valve if self.rig is not None else Valve.A)
+        self.holding.reset()
+        self._sw0, self._t_enable = self.valve.switchings, t
         self.supervisor.reset_output(0.0)
         self.latched = None
         self.state = DriveState.ENABLED
@@ -299,12 +335,25 @@ class Drive:
         if math.isfinite(x) and FaultCode.POSITION_JUMP in self.supervisor.active:
             self.x = x  # the operator believes the reading that jumped: it is the position now
         self.supervisor.jump.restart(self.x, t)
+        self._reset_estimates()  # what was learnt up to a fault is not trusted after it
         if math.isfinite(self.x):
             self.estimator.reset(self.x, 0.0)  # an estimator gone non-finite starts afresh
             self.state = DriveState.DISABLED
         else:  # never had a valid sample: wait for one
             self.state = DriveState.INIT
         return self.status()
+
+    def _cmd_reset_estimates(self, t: float, name: str, args: dict) -> dict:
+        """MDSC's th^, d0^, beta^ and D^ back to nominal; in any state (a running loop takes
+        them from the next cycle on, as a gains change)."""
+        self._reset_estimates()
+        return self.status()
+
+    def _reset_estimates(self) -> None:
+        for ctrl in self.controllers.values():
+            reset = getattr(ctrl, "reset_estimates", None)
+            if reset is not None:
+                reset()
 
     def _cmd_move(self, t: float, name: str, args: dict) -> dict:
         self._refuse_unless_enabled(name)
@@ -351,7 +400,7 @@ class Drive:
         if kind != self.kind:
             new = self.controllers[kind]
             if self.state in (DriveState.ENABLED, DriveState.QUICK_STOP):
-                new.reset(self.x1 - self.x0, self.x2, self.x3, self.rel, self.u)  # bumpless: u0 = u now
+                new.reset(self.x1 - self.x0, self.x2, self.x3, self.rel, self.u_cmd)  # bumpless: the law's u now
             self.kind, self.controller = kind, new
         return self.status()
 
@@ -398,6 +447,17 @@ class Drive:
 
     def status(self) -> dict:
         return status.drive_dict(self)  # the fields: pneuservo.daemon.status.DRIVE
+
+    def estimates(self) -> dict[str, float]:
+        """MDSC's th^, d0^, beta^, D^ (SI, control.md section 4); empty under another law."""
+        est = getattr(self.controller, "estimates", None)
+        return est() if est is not None else {}
+
+    def valve_rate(self) -> float:
+        """Switchings a second of the control path's valve since the last enable (0 when not enabled)."""
+        span = self.t - self._t_enable
+        active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
+        return (self.valve.switchings - self._sw0) / span if active and span > 0 else 0.0
 
     def signals(self) -> dict[str, float]:
         sig = {"x": self.x, "x_ref": self.out.x_ref, "u": self.u, "u_raw": self.u_raw, "x0": self.x0,

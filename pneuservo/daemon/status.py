@@ -32,6 +32,17 @@ DRIVE: tuple[tuple[str, Callable[[Any], Any]], ...] = (
     ("x3", lambda d: d.x3),
     ("motion_done", lambda d: d.out.motion_done),
     ("position_rejected", lambda d: d.supervisor.jump.rejected),
+    # MDSC's estimates (docs/control.md section 4.2; NaN under another law), SI
+    ("th1", lambda d: d.out.th1),
+    ("th2", lambda d: d.out.th2),
+    ("th3", lambda d: d.out.th3),
+    ("d0", lambda d: d.out.d0),
+    ("beta", lambda d: d.out.beta),
+    ("D", lambda d: d.out.D),
+    # the control path's valve (pneuservo.actuation): +1 A, -1 B; switchings since start-up
+    ("valve", lambda d: d.out.valve),
+    ("valve_switchings", lambda d: d.out.valve_switchings),
+    ("valve_switchings_per_s", lambda d: d.valve_rate()),
 )
 
 RIG: tuple[tuple[str, Callable[[Any], Any]], ...] = (
