@@ -21,6 +21,24 @@ class CanConfig:
 
 
 @dataclass(frozen=True)
+class E2EConfig:
+    """End-to-end protection of the bus frames (hal.protocol.e2e) and how bus trouble is judged."""
+
+    window: int = spec(1000, ge=1, le=1_000_000,
+                       doc="a frame's counter may be at most this far ahead of the last one (frames lost in a stall)")
+    max_age: float = spec(0.1, gt=0, le=10, unit="s", doc="refuse frames older than this by the sender's clock")
+    resync_time: float = spec(0.05, gt=0, le=10, unit="s",
+                              doc="without an accepted frame this long, the stream restarts (a sender reboot)")
+    resync_frames: int = spec(1, ge=1, le=100, doc="consecutive frames that (re)start a stream")
+    key_file: str = spec("", doc="shared MAC key (hex, 16..64 bytes) on both sides; empty = CRC only; "
+                                 "refused if others may read it")
+    max_rx_frames: int = spec(64, ge=4, le=4096, doc="bus frames read per cycle at most: a flood costs this, not more")
+    fault_time: float = spec(0.05, gt=0, le=10, unit="s",
+                             doc="bus errors, or refused frames while sensor frames go missing, this long are a "
+                                 "fault (209 BUS_ERROR, 210 E2E_REFUSED)")
+
+
+@dataclass(frozen=True)
 class SerialConfig:
     """A serial link opened with pyserial's serial_for_url (device path, loop://, pty path)."""
 
@@ -106,6 +124,7 @@ class RigConfig:
     valve: ValveConfig = field(default_factory=ValveConfig)
     position: PositionConfig = field(default_factory=PositionConfig)
     pressure: PressureConfig = field(default_factory=PressureConfig)
+    e2e: E2EConfig = field(default_factory=E2EConfig)
     watchdog_timeout: float = spec(0.05, gt=0, le=10, unit="s", doc="DSP puts outputs safe after this")
     sensor_timeout: float = spec(0.02, gt=0, le=10, unit="s",
                                  doc="the rig goes safe and raises when no sensor frame came for this long")

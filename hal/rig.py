@@ -20,6 +20,13 @@ A DSP reboot (its REBOOTED flag coming up) is counted, not taken for lost frames
 rig sends its DspConfig again. A sensor frame older than ``sensor_timeout`` while ACTIVE
 makes ``read`` send the safe command, drop to INACTIVE and raise RigError (the DSP's own
 watchdog covers the other direction). Heartbeats go out every ``status_period`` from ``read``.
+
+Bus trouble is counted, and judged here (``rig.e2e.fault_time``, T): bus errors (failed
+receives or sends) in every read for T raise BusFault(209 BUS_ERROR); frames refused by the
+E2E checks while sensor frames go missing, for T, or a sensor time-out while frames were
+being refused, raise BusFault(210 E2E_REFUSED). Refusals without loss (a replayed capture
+or a flood next to an intact stream) are counted only: the control goes on. Each raise
+sends the safe command first.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from typing import Callable
 from hal.config import RigConfig
 from hal.devices import PositionSensor, PressureSensor, Regulator, Valve
 from hal.link import Link
+from hal.protocol.can_codec import refusals
 from hal.messages import CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, SensorFrame, Status
 from hal.messages import Valve as ValvePosition
 from pneuservo.errors import CommandError, RigError
@@ -41,6 +49,16 @@ from hal.resource import Closeable
 
 
 _REBOOTED = int(Status.REBOOTED)
+BUS_ERROR = 209  # pneuservo.daemon.supervisor.FaultCode.BUS_ERROR
+E2E_REFUSED = 210  # pneuservo.daemon.supervisor.FaultCode.E2E_REFUSED
+
+
+class BusFault(RigError):
+    """Persistent bus trouble; ``code`` is the fault code (BUS_ERROR, E2E_REFUSED), ``value`` its measure."""
+
+    def __init__(self, code: int, message: str, value: float) -> None:
+        super().__init__(message)
+        self.code, self.value = code, value
 
 
 class RigState(enum.Enum):
@@ -85,7 +103,7 @@ class Rig(Closeable):
         self.dsp_heartbeat: Heartbeat | None = None
         self.faults: deque[Fault] = deque(maxlen=64)
         self.stats = {"frames": 0, "lost": 0, "reboots": 0, "out_of_range": 0, "timeouts": 0,
-                      "commands": 0, "faults": 0}
+                      "commands": 0, "faults": 0, "bus_faults": 0}
         self._cmd_seq = 0
         # The command last sent, as the DSP was asked to apply it (for telemetry and status).
         self.last_voltage = self.regulator.safe_voltage
@@ -98,6 +116,14 @@ class Rig(Closeable):
         self._last_rebooted = False
         self._resend_config = False
         self._closed = False
+        self._fault_time = cfg.e2e.fault_time
+        self._trouble = link.trouble()  # (bus errors, E2E refusals) at the last read
+        self._reset_trouble(self._t_frame)
+
+    def _reset_trouble(self, now: float) -> None:
+        self._t_bus_ok = now  # the last read without a bus error
+        self._refused_since_frame = 0  # E2E refusals since the last sensor frame
+        self._t_window, self._window_lost, self._window_refused, self._bad_windows = now, 0, 0, 0
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -106,7 +132,10 @@ class Rig(Closeable):
         self._require_open()
         if self.state != RigState.UNCONFIGURED:
             raise CommandError(f"configure: rig is {self.state.value}, not unconfigured")
-        self.link.send(DspConfig(self.cfg.watchdog_timeout, self.valve.safe))
+        # The DSP's freshness check starts a stream on resync_frames consecutive frames: send
+        # the (idempotent) config that often so that it is not lost before the stream starts.
+        for _ in range(self.cfg.e2e.resync_frames):
+            self.link.send(DspConfig(self.cfg.watchdog_timeout, self.valve.safe))
         self.safe()
         self.state = RigState.INACTIVE
 
@@ -117,6 +146,7 @@ class Rig(Closeable):
             raise CommandError(f"activate: rig is {self.state.value}, not inactive")
         self.valve.reset()
         self._t_frame = max(self._t_frame, self.clock() - self.cfg.sensor_timeout / 2)
+        self._reset_trouble(self.clock())
         self.state = RigState.ACTIVE
 
     def deactivate(self) -> None:
@@ -163,6 +193,7 @@ class Rig(Closeable):
         s.age = now - self._t_frame
         s.lost = self._lost_pending
         self._lost_pending = 0
+        self._judge_trouble(now, frames, s.lost)
         if now - self._t_heartbeat >= self.cfg.status_period:
             self._t_heartbeat = now
             state = DspState.ACTIVE if self.state == RigState.ACTIVE else DspState.SAFE
@@ -170,9 +201,51 @@ class Rig(Closeable):
         if s.age > self.cfg.sensor_timeout and self.state == RigState.ACTIVE:
             self.stats["timeouts"] += 1
             self.deactivate()
-            raise RigError(f"no sensor frame for {s.age * 1e3:.1f} ms (rig.sensor_timeout "
-                           f"{self.cfg.sensor_timeout * 1e3:.1f} ms): outputs safe")
+            msg = (f"no sensor frame for {s.age * 1e3:.1f} ms (rig.sensor_timeout "
+                   f"{self.cfg.sensor_timeout * 1e3:.1f} ms)")
+            if self._refused_since_frame:
+                raise BusFault(E2E_REFUSED, f"{msg} while {self._refused_since_frame} frames were refused "
+                               f"({self.refusal_text()}): outputs safe", float(self._refused_since_frame))
+            raise RigError(f"{msg}: outputs safe")
         return s
+
+    def _judge_trouble(self, now: float, frames: int, lost: int) -> None:
+        """Count this read's bus errors and refusals; raise BusFault when they persist (ACTIVE only)."""
+        errors, refused = self.link.trouble()
+        last_errors, last_refused = self._trouble
+        self._trouble = (errors, refused)
+        if errors == last_errors:
+            self._t_bus_ok = now
+        new = refused - last_refused
+        self._refused_since_frame = new if frames else self._refused_since_frame + new
+        self._window_lost += lost
+        self._window_refused += new
+        half = 0.5 * self._fault_time
+        if now - self._t_window >= half:  # two windows in a row with losses and refusals: persistent
+            bad = self._window_lost > 0 and self._window_refused >= self._window_lost
+            self._bad_windows = self._bad_windows + 1 if bad else 0
+            self._t_window, self._window_lost, self._window_refused = now, 0, 0
+        if self.state != RigState.ACTIVE:
+            return
+        if now - self._t_bus_ok > self._fault_time:
+            self.stats["bus_faults"] += 1
+            self.deactivate()
+            raise BusFault(BUS_ERROR, f"bus errors for {(now - self._t_bus_ok) * 1e3:.0f} ms "
+                           f"(rig.e2e.fault_time {self._fault_time * 1e3:.0f} ms): {self.link.last_error}: outputs safe",
+                           now - self._t_bus_ok)
+        if self._bad_windows >= 2:
+            self._bad_windows = 0
+            self.stats["bus_faults"] += 1
+            self.deactivate()
+            raise BusFault(E2E_REFUSED, f"sensor frames lost while frames were refused for {self._fault_time * 1e3:.0f} ms "
+                           f"(rig.e2e.fault_time; {self.refusal_text()}): outputs safe", float(refused))
+
+    def refusals(self) -> dict[str, int]:
+        """Frames refused so far by reason (crc, mac, replay, gap, stale, malformed, bus_error)."""
+        return refusals(self.link.stats)
+
+    def refusal_text(self) -> str:
+        return ", ".join(f"{k} {v}" for k, v in self.refusals().items() if v) or "none"
 
     def _count_gap(self, msg: SensorFrame) -> None:
         last = self._last_seq

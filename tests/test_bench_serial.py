@@ -79,7 +79,7 @@ GARBAGE = textwrap.dedent('''
         seq += 1
         port.write(codec.encode(CommandFrame(seq, 1.0, Valve.A))); sent["valid"] += 1
         junk = rng.randbytes(rng.randrange(1, 40)); port.write(junk); sent["random_bytes"] += len(junk)
-        bad = bytearray(codec.encode(CommandFrame(seq + 1, 9.0, Valve.B))); bad[5] ^= 0x40
+        bad = bytearray(codec.encode(CommandFrame(seq + 1, 9.0, Valve.B))); bad[2] ^= 0x40  # the ID: COBS-valid
         port.write(bad); sent["bad_crc16"] += 1
         seq += 1
         port.write(codec.encode(CommandFrame(seq, 12.5, Valve.B), strict=False)); sent["out_of_range"] += 1
@@ -113,7 +113,7 @@ def test_random_bytes_on_the_line_are_counted_dropped_and_never_applied(dsp_pty)
     assert link["bad_frames"] >= sent["bad_crc16"] and link["bad_crc16"] >= sent["bad_crc16"]
     assert link["garbage_bytes"] > 0.5 * sent["random_bytes"]
     assert summary["link_drops"] == link["bad_frames"] + link["out_of_range"] + link["wrong_direction"] \
-        + link["bad_crc"] + link["repeated"] + link["out_of_order"] + link["unknown_id"] + link["bad_length"]
-    assert sent["status_rx_bad"] == summary["link_drops"] & 0xFF  # reported in DspStatus
+        + link["crc"] + link["replay"] + link["gap"] + link["stale"] + link["unknown_id"] + link["bad_length"]
+    assert sent["status_rx_bad"] == summary["link_drops"] & 0xFFFF  # reported in DspStatus
     assert summary["applied_max_voltage"] == pytest.approx(1.0, abs=1e-3)
     assert summary["applied_ticks"]["B"] == 0 and summary["applied_ticks"]["A"] > 100

@@ -104,7 +104,7 @@ def test_injected_loss_is_accounted_for_over_the_bus(netns):
     span = rep["seq_last"] - rep["seq_first"] + 1
     assert rep["frames"] + rep["lost"] == span, rep
     assert 0.15 < rep["lost"] / span < 0.25
-    assert rep["lost"] == rep["link"]["lost"]
+    assert rep["link"]["lost"] == 0  # the DSP dropped them before sending: the wire's counter has no gap
 
 
 GARBAGE = textwrap.dedent('''
@@ -116,7 +116,7 @@ GARBAGE = textwrap.dedent('''
     codec = CanCodec(0x100, 0, "pc")  # the default rig.can.node_id
     bus = can.Bus(interface="udp_multicast", channel=group)
     def send(aid, data):
-        bus.send(can.Message(arbitration_id=aid, data=bytes(data), is_extended_id=False))
+        bus.send(can.Message(arbitration_id=aid, data=bytes(data), is_extended_id=False, is_fd=len(data) > 8))
     while bus.recv(1.0) is None:  # the DSP is up and has joined the group
         pass
     sent = dict.fromkeys(["valid", "bad_crc", "bad_length", "unknown_id", "out_of_range"], 0)
@@ -154,12 +154,12 @@ def test_garbage_on_the_bus_is_counted_reported_and_never_applied(netns):
     sent = last_json(res.stdout)
     summary = stop_dsp(dsp)
     link = summary["link"]
-    assert link["bad_crc"] == sent["bad_crc"] == 300
+    assert link["crc"] == sent["bad_crc"] == 300
     assert link["bad_length"] == sent["bad_length"]
     assert link["unknown_id"] == sent["unknown_id"]
     assert link["out_of_range"] == sent["out_of_range"]
     assert summary["link_drops"] == 4 * 300
-    assert sent["status_rx_bad"] == (4 * 300) & 0xFF  # reported in DspStatus (an 8-bit counter)
+    assert sent["status_rx_bad"] == 4 * 300  # reported in DspStatus (a 16-bit counter)
     assert summary["rx_ok"] == sent["valid"]  # every valid command taken, none of the rest
     # Only the valid command (1 V, valve A) was ever applied; the garbage asked for 9-12.5 V on B.
     assert summary["applied_max_voltage"] == pytest.approx(1.0, abs=1e-3)

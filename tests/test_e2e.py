@@ -1,22 +1,16 @@
-"""CRC-8 / CRC-16 and the rolling-counter classification."""
+"""E2E primitives: the CRCs, the freshness check and the MAC key file."""
 
 from __future__ import annotations
+
+import binascii
+import os
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hal.protocol.e2e import OUT_OF_ORDER, REPEATED, CounterCheck, crc8, crc8_e2e, crc16
-
-
-def crc8_bitwise(data: bytes) -> int:
-    """Reference CRC-8 SAE J1850, bit by bit (poly 0x1D, init 0xFF, xorout 0xFF)."""
-    c = 0xFF
-    for b in data:
-        c ^= b
-        for _ in range(8):
-            c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
-    return c ^ 0xFF
+from hal.protocol.e2e import (GAP, MASK32, REPLAY, STALE, UNSYNCED, Freshness, KeyFileError, crc16, crc32_e2e,
+                              load_key)
 
 
 def crc16_bitwise(data: bytes) -> int:
@@ -28,96 +22,109 @@ def crc16_bitwise(data: bytes) -> int:
     return c
 
 
+def crc32_bitwise(data: bytes) -> int:
+    """Reference CRC-32 (IEEE 802.3, reflected poly 0xEDB88320), bit by bit."""
+    c = 0xFFFFFFFF
+    for b in data:
+        c ^= b
+        for _ in range(8):
+            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
+    return c ^ 0xFFFFFFFF
+
+
 def test_check_values() -> None:
-    # the catalogued check values of CRC-8/SAE-J1850 and CRC-16/CCITT-FALSE
-    assert crc8(b"123456789") == 0x4B
     assert crc16(b"123456789") == 0x29B1
-    assert crc8(b"") == 0x00
+    assert binascii.crc32(b"123456789") == 0xCBF43926
 
 
 @given(st.binary(max_size=64))
-def test_crc_tables_match_bitwise_reference(data: bytes) -> None:
-    assert crc8(data) == crc8_bitwise(data)
+def test_crc16_matches_bitwise_reference(data: bytes) -> None:
     assert crc16(data) == crc16_bitwise(data)
 
 
-@given(st.integers(0, 0x7FF), st.binary(min_size=8, max_size=8))
-def test_e2e_crc_covers_data_id_then_payload(data_id: int, data: bytes) -> None:
-    assert crc8_e2e(data_id, data) == crc8(data_id.to_bytes(2, "little") + data[1:])
-    # byte 0 is where the CRC goes: it is not part of the protected data
-    assert crc8_e2e(data_id, b"\x00" + data[1:]) == crc8_e2e(data_id, b"\xff" + data[1:])
+@given(st.integers(0, 0x7FF), st.binary(min_size=4, max_size=40))
+def test_e2e_crc_covers_data_id_then_the_frame_after_the_crc(data_id: int, frame: bytes) -> None:
+    assert crc32_e2e(data_id, frame) == crc32_bitwise(data_id.to_bytes(4, "little") + frame[4:])
+    assert crc32_e2e(data_id, b"\0" * 4 + frame[4:]) == crc32_e2e(data_id, b"\xff" * 4 + frame[4:])
 
 
-def test_e2e_crc_detects_every_one_and_two_bit_error() -> None:
-    data_id, data = 0x121, bytes.fromhex("00150400096c0237")
-    ref = crc8_e2e(data_id, data)
-    word = int.from_bytes(data_id.to_bytes(2, "little") + data[1:], "little")
-    nbits = 8 * 9
-    missed = 0
-    for i in range(nbits):
-        for j in range(i, nbits):
-            flipped = (word ^ (1 << i) ^ (1 << j) if i != j else word ^ (1 << i)).to_bytes(9, "little")
-            fid = int.from_bytes(flipped[:2], "little")
-            missed += crc8_e2e(fid, b"\x00" + flipped[2:]) == ref
-    assert missed == 0
+def fresh() -> Freshness:
+    return Freshness(window=64, max_age=0.1, resync_time=0.05, resync_frames=1)
 
 
-def test_counter_ok_and_wrap() -> None:
-    cc = CounterCheck(4)
-    verdicts = [cc.check(k % 16) for k in range(40)]
-    assert verdicts == [0] * 40
-    assert cc.counts == {"ok": 40, "repeated": 0, "out_of_order": 0, "lost": 0, "resync": 0}
+def test_strictly_newer_within_the_window() -> None:
+    f = fresh()
+    t = 10.0
+    ts = lambda t: int(t * 1e6) & MASK32  # noqa: E731 - the sender's clock: ours, here
+    assert f.check(MASK32 - 1, ts(t), t) == 0  # the first frame starts the stream
+    assert f.check(MASK32, ts(t), t) == 0
+    assert f.check(0, ts(t), t) == 0  # the counter wraps
+    assert f.check(0, ts(t), t) == REPLAY
+    assert f.check(MASK32, ts(t), t) == REPLAY
+    assert f.check(3, ts(t), t) == 2  # two lost
+    assert f.check(3 + 65, ts(t), t) == GAP
+    assert f.check(3 + 64, ts(t) - 100_001, t) == STALE
+    assert f.check(3 + 64, ts(t) - 99_000, t) == 63
 
 
-@pytest.mark.parametrize("n_lost", range(1, 12))
-def test_counter_lost_n(n_lost: int) -> None:
-    cc = CounterCheck(4)
-    cc.check(14)
-    assert cc.check((15 + n_lost) % 16) == n_lost
-    assert cc.check((16 + n_lost) % 16) == 0
-    assert cc.counts["lost"] == n_lost
+@given(st.lists(st.integers(1, 64), min_size=1, max_size=50))
+def test_every_loss_inside_the_window_is_counted(steps: list[int]) -> None:
+    f = fresh()
+    c, lost = 12345, 0
+    f.check(c, 0, 0.0)
+    for d in steps:
+        c += d
+        lost += f.check(c & MASK32, 0, 0.0)
+    assert lost == sum(steps) - len(steps)
 
 
-def test_counter_repeated_and_out_of_order() -> None:
-    cc = CounterCheck(4)
-    for c in (3, 4, 5):
-        assert cc.check(c) == 0
-    assert cc.check(5) == REPEATED
-    assert cc.check(4) == OUT_OF_ORDER  # one older than the last
-    assert cc.check(6) == 0  # the stream goes on; the late frame did not move it
-    assert cc.check(3) == OUT_OF_ORDER
-    assert cc.counts == {"ok": 4, "repeated": 1, "out_of_order": 2, "lost": 0, "resync": 0}
+@given(st.integers(0, MASK32), st.integers(0, MASK32))
+def test_an_old_counter_never_passes(start: int, replayed: int) -> None:
+    """Whatever frame is replayed, it is accepted only if it is newer than the last and within the window."""
+    f = fresh()
+    f.check(start, 0, 0.0)
+    d = (replayed - start) & MASK32
+    verdict = f.check(replayed, 0, 0.0)
+    assert (verdict >= 0) == (1 <= d <= 64)
 
 
-def test_counter_resynchronises_after_silence() -> None:
-    cc = CounterCheck(4)
-    cc.check(8)
-    # after a long silence the peer resumes at 6: looks 2 older, rejected ...
-    assert cc.check(6) == OUT_OF_ORDER
-    # ... but the next one follows on from it: the check accepts the new stream
-    assert cc.check(7) >= 0
-    assert cc.resynced
-    assert cc.check(8) == 0 and not cc.resynced
-    assert cc.counts["resync"] == 1
+def test_resync_needs_consecutive_frames_with_advancing_time() -> None:
+    f = Freshness(resync_frames=3)
+    assert [f.check(c, c * 1000, 0.0) for c in (7, 9, 10)] == [UNSYNCED] * 3
+    assert f.check(11, 11_000, 0.0) == 0 and f.resynced and f.syncs == 1
+    # after resync_time without an accepted frame, a new stream: again three in a row
+    assert [f.check(c, 500_000 + c * 1000, 0.06) for c in (1, 2, 3)] == [UNSYNCED, UNSYNCED, 0]
+    assert f.syncs == 2
 
 
-def test_counter_reset_and_bounds() -> None:
-    cc = CounterCheck(4)
-    cc.check(1)
-    cc.reset()
-    assert cc.check(1) == 0  # the first after a reset is never a repeat
-    with pytest.raises(ValueError):
-        CounterCheck(4, max_delta=16)
+def test_the_age_follows_a_slowly_drifting_sender_clock() -> None:
+    f = fresh()
+    t, ts = 0.0, 0
+    for _ in range(20_000):  # 20 s with the sender's clock 100 ppm slow
+        assert f.check(ts // 1000 + 1, ts, t) >= 0
+        t += 0.001
+        ts += 1000 - 0  # it stamps 1 ms per period...
+        t += 1e-7  # ...while ours runs 100 ppm fast
+    assert f.check(ts // 1000 + 1, ts - 99_000, t) >= 0  # 99 ms old by its own clock: still inside max_age
 
 
-@given(st.lists(st.integers(0, 11), min_size=1, max_size=200))
-def test_counter_counts_every_gap_exactly(gaps: list[int]) -> None:
-    """A stream with up to 11 frames dropped at a time: each loss is counted exactly."""
-    cc = CounterCheck(4)
-    seq = 0
-    cc.check(0)
-    for g in gaps:
-        seq += g + 1
-        assert cc.check(seq % 16) == g
-    assert cc.counts["lost"] == sum(gaps)
-    assert cc.counts["ok"] == len(gaps) + 1
+def write_key(tmp_path, text: str, mode: int) -> str:
+    path = tmp_path / "bus.key"
+    path.write_text(text)
+    os.chmod(path, mode)
+    return str(path)
+
+
+def test_key_file(tmp_path) -> None:
+    assert load_key(write_key(tmp_path, "00" * 32 + "\n", 0o600)) == bytes(32)
+    assert load_key(write_key(tmp_path, "ab" * 16, 0o640)) == b"\xab" * 16
+    for text, mode, reason in (("00" * 32, 0o644, "others read"), ("00" * 32, 0o620, "others read or write"),
+                               ("zz" * 32, 0o600, "not hex"), ("00" * 8, 0o600, "16..64 bytes")):
+        with pytest.raises(KeyFileError, match=reason.split()[0]) as exc:
+            load_key(write_key(tmp_path, text, mode))
+        assert "bus.key" in str(exc.value) and "\n" not in str(exc.value)
+    with pytest.raises(KeyFileError, match="No such file"):
+        load_key(str(tmp_path / "missing.key"))
+    os.mkfifo(tmp_path / "fifo.key", 0o600)
+    with pytest.raises(KeyFileError, match="not a regular file"):
+        load_key(str(tmp_path / "fifo.key"))

@@ -20,7 +20,7 @@ from hal.drivers import driver_class, open_link
 from hal.drivers.can_link import CanLink
 from hal.drivers.serial_link import SerialLink
 from hal.messages import CommandFrame, DspConfig, DspState, Heartbeat, SensorFrame, Status, Valve
-from hal.protocol.e2e import crc8_e2e
+from hal.protocol.e2e import crc32_e2e
 from hal.protocol.serial_codec import SerialCodec
 from pneuservo.errors import RigError
 
@@ -80,7 +80,7 @@ def test_bad_frames_on_the_bus_are_counted_and_dropped(can_cfg: CanConfig) -> No
         raw.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))  # repeated
         assert [m.seq for m in pc.poll()] == [0]  # one poll: the foreign frames do not end it early
         s = pc.stats
-        assert (s["bad_length"], s["bad_crc"], s["repeated"], s["decoded"]) == (1, 1, 1, 1)
+        assert (s["bad_length"], s["crc"], s["replay"], s["decoded"]) == (1, 1, 1, 1)
         assert s["unknown_id"] == 2 and s["echo"] == 0  # the 29-bit and the foreign frame
 
 
@@ -175,7 +175,8 @@ def test_serial_link_over_a_pty() -> None:
             os.write(master, dsp.encode(sensor(0)) + b"\x13\x37garbage" + dsp.encode(sensor(1)) + dsp.encode(sensor(3)))
             got = _poll_until(pc, 3)
             assert [m.seq for m in got] == [0, 1, 3]
-            assert pc.stats["lost"] == 1 and pc.stats["garbage_bytes"] == 9
+            # seq 2 was never sent: the wire lost nothing (its counter has no gap); the rig counts the seq gap
+            assert pc.stats["lost"] == 0 and pc.stats["garbage_bytes"] == 9
             assert pc.fileno() is not None
             pc.send(CommandFrame(7, 6.5, Valve.A))
             assert dsp.feed(os.read(master, 4096)) == [CommandFrame(7, 6.5, Valve.A, True)]
@@ -211,9 +212,9 @@ def test_crc_helper_is_what_the_link_puts_on_the_bus(can_cfg: CanConfig) -> None
     with CanLink(can_cfg, "dsp") as dsp, can.Bus(interface="virtual", channel=can_cfg.channel) as raw:
         dsp.send(sensor(2))
         msg = raw.recv(timeout=1.0)
-        assert msg is not None and msg.arbitration_id == 0x121 and msg.dlc == 8
-        assert msg.data[0] == crc8_e2e(0x121, bytes(msg.data))
-        assert msg.data[1] & 0x0F == 2
+        assert msg is not None and msg.arbitration_id == 0x121 and msg.dlc == 32 and msg.is_fd
+        assert int.from_bytes(msg.data[:4], "little") == crc32_e2e(0x121, bytes(msg.data))
+        assert int.from_bytes(msg.data[20:24], "little") == 2  # Seq
 
 
 UDP_PAIR = """

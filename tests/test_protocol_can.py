@@ -1,4 +1,4 @@
-"""CAN codec: round trips, scaling and limits, E2E rejection, ID mapping, cantools cross-check."""
+"""CAN codec: round trips, scaling and limits, E2E refusal (CRC, freshness, MAC), ID mapping, cantools cross-check."""
 
 from __future__ import annotations
 
@@ -23,8 +23,8 @@ from hal.messages import (
     Status,
     Valve,
 )
-from hal.protocol.can_codec import CanCodec, load_db
-from hal.protocol.e2e import crc8_e2e
+from hal.protocol.can_codec import FRAME_LENGTH, CanCodec, load_db
+from hal.protocol.e2e import MASK32, crc32_e2e, mac
 
 # Half the wire resolution of each scaled field (the DBC's scale / 2), written out independently.
 TOL = {"x": 1e-6, "p1": 62.5, "p2": 62.5, "voltage": 1e-4, "uptime": 5e-4, "watchdog_timeout": 5e-4,
@@ -36,14 +36,14 @@ state = st.sampled_from(DspState)
 valve = st.sampled_from(Valve)
 
 DSP_MSGS = st.one_of(
-    st.builds(SensorFrame, st.integers(0, 15), st.floats(-0.02, 1.02), st.floats(0, 1e6), st.floats(0, 1e6), status),
+    st.builds(SensorFrame, st.integers(0, 2**32 - 1), st.floats(-0.02, 1.02), st.floats(0, 1e6), st.floats(0, 1e6), status),
     st.builds(Heartbeat, st.integers(0, 255), state, st.floats(0, 4294967.295)),
-    st.builds(DspStatus, state, status, st.integers(0, 65535), st.integers(0, 255), st.integers(0, 255),
+    st.builds(DspStatus, state, status, st.integers(0, 2**32 - 1), st.integers(0, 65535), st.integers(0, 255),
               st.integers(0, 255)),
     st.builds(Fault, st.integers(0, 255), f32),
 )  # fmt: skip
 PC_MSGS = st.one_of(
-    st.builds(CommandFrame, st.integers(0, 15), st.floats(0, 10), valve, st.booleans()),
+    st.builds(CommandFrame, st.integers(0, 2**32 - 1), st.floats(0, 10), valve, st.booleans()),
     st.builds(Heartbeat, st.integers(0, 255), state, st.floats(0, 4294967.295)),
     st.builds(DspConfig, st.floats(0.001, 10), valve, st.booleans()),
     st.builds(Inject, st.sampled_from([k for k in InjectKind if k != InjectKind.SINE]), f32, st.floats(0, 65.535)),
@@ -62,15 +62,40 @@ def assert_close(got: Message, want: Message) -> None:
             assert g == w, f.name
 
 
-def pair(base: int = 0x100, node: int = 1) -> tuple[CanCodec, CanCodec]:
-    return CanCodec(base, node, "pc"), CanCodec(base, node, "dsp")
+class Clock:
+    """A settable clock [s] shared by both codecs of a test: frames are stamped and aged by it."""
+
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+KEY = bytes(range(32))
+
+
+def pair(base: int = 0x100, node: int = 1, key: bytes | None = None, clock: Clock | None = None
+         ) -> tuple[CanCodec, CanCodec]:
+    clock = clock or Clock()
+    return CanCodec(base, node, "pc", key=key, clock=clock), CanCodec(base, node, "dsp", key=key, clock=clock)
+
+
+def craft(codec: CanCodec, name: str, signals: int, counter: int, ts_us: int, key: bytes | None = None) -> tuple[int, bytes]:
+    """A frame built from raw bits as an attacker who knows the protocol would: valid CRC (and MAC with the key)."""
+    arb = codec.entries[name].arb_id
+    body = bytearray((signals | (counter & MASK32) << 32 | (ts_us & MASK32) << 64).to_bytes(FRAME_LENGTH, "little"))
+    if key is not None:
+        body[24:] = mac(key, arb, bytes(body[4:24]))
+    body[:4] = crc32_e2e(arb, bytes(body)).to_bytes(4, "little")
+    return arb, bytes(body)
 
 
 @given(DSP_MSGS)
 def test_dsp_to_pc_round_trip(msg: Message) -> None:
     pc, dsp = pair()
     arb, data = dsp.encode(msg)
-    assert len(data) == 8
+    assert len(data) == 32
     assert_close(pc.decode(arb, data), msg)
     assert pc.stats["decoded"] == 1
 
@@ -94,15 +119,16 @@ def test_compiled_layout_matches_cantools(msg: Message) -> None:
     for name, v in ref.items():
         assert ours[name] == pytest.approx(v, rel=1e-12, abs=1e-12), name
     assert db.encode_message(arb, ref) == data
-    assert ref["CRC"] == data[0] == crc8_e2e(arb, data)
+    assert ref["CRC"] == int.from_bytes(data[:4], "little") == crc32_e2e(arb, data)
+    assert ref["Counter"] == codec.tx_counter and ref["MAC"] == 0
 
 
 def test_scaling_and_limits_on_the_wire() -> None:
     pc, dsp = pair(node=0)
-    arb, data = dsp.encode(SensorFrame(0, 1.02, 1e6, 0.0, Status.END_STOP))
+    arb, data = dsp.encode(SensorFrame(9, 1.02, 1e6, 0.0, Status.END_STOP))
     sig = pc.signal_values(arb, data)
-    assert sig == {"CRC": data[0], "Counter": 0, "Status": 16, "Position": pytest.approx(1.02),
-                   "P1": 1e6, "P2": 0.0}  # fmt: skip
+    assert sig == {"CRC": int.from_bytes(data[:4], "little"), "Counter": dsp.tx_counter, "Timestamp": 100.0 % 4294.967296,
+                   "MAC": 0, "Seq": 9, "Status": 16, "Position": pytest.approx(1.02), "P1": 1e6, "P2": 0.0}  # fmt: skip
     # 2 um position, 125 Pa pressure and 0.2 mV voltage steps
     x0 = pc.decode(*dsp.encode(SensorFrame(1, 0.5, 1e5, 1e5))).x
     x1 = pc.decode(*dsp.encode(SensorFrame(2, 0.5 + 2e-6, 1e5 + 125, 1e5))).x
@@ -123,64 +149,134 @@ def test_scaling_and_limits_on_the_wire() -> None:
 
 
 def test_out_of_range_values_are_rejected_by_the_receiver() -> None:
-    pc, dsp = pair()
+    clock = Clock()
+    pc, dsp = pair(clock=clock)
     # a DSP saturating like an ADC: the wire carries 12 V, the receiver refuses it
     arb, data = pc.encode(CommandFrame(0, 12.0, Valve.A), strict=False)
     assert dsp.decode(arb, data) is None
     arb, data = dsp.encode(SensorFrame(0, 5.0, 2e6, 1e5), strict=False)
     assert pc.decode(arb, data) is None
-    # a raw DspState 5 and a DSP watchdog of 0 ms (every Inject kind of the 4 bits is in use), with
-    # valid CRC and counter
-    for name, codec, rx, raw in (("DspStatus", dsp, pc, 5 << 12 | 2 << 8), ("DspConfig", pc, dsp, 1 << 8)):
-        arb = codec.entries[name].arb_id
-        data = bytearray(raw.to_bytes(8, "little"))
-        data[0] = crc8_e2e(arb, data)
-        assert rx.decode(arb, bytes(data)) is None
+    # a raw DspState 5 and a DSP watchdog of 0 ms, with valid CRC and a fresh counter
+    ts = int(clock.t * 1e6)
+    assert pc.decode(*craft(dsp, "DspStatus", 5 << 96, dsp.tx_counter + 1, ts)) is None
+    assert dsp.decode(*craft(pc, "DspConfig", 1 << 96, pc.tx_counter + 1, ts)) is None
     assert dsp.stats["out_of_range"] == 2 and pc.stats["out_of_range"] == 2
-    # the counter consumed the rejected frames: the next good one shows no loss
+    # the freshness consumed the rejected frames: the next good one (counter + 2) shows one loss, ours
+    dsp.tx_counter += 1
     assert pc.decode(*dsp.encode(SensorFrame(1, 0.1, 1e5, 1e5))).seq == 1
     assert pc.stats["lost"] == 0
 
 
-def test_every_single_bit_flip_is_rejected() -> None:
+def test_every_single_bit_flip_is_refused() -> None:
     pc, dsp = pair()
     arb, data = dsp.encode(SensorFrame(7, 0.25, 4e5, 1.5e5, Status.WATCHDOG))
-    for bit in range(64):
-        flipped = (int.from_bytes(data, "little") ^ (1 << bit)).to_bytes(8, "little")
+    for bit in range(8 * FRAME_LENGTH):
+        flipped = (int.from_bytes(data, "little") ^ (1 << bit)).to_bytes(FRAME_LENGTH, "little")
         assert pc.decode(arb, flipped) is None
-    assert pc.stats["bad_crc"] == 64 and pc.stats["decoded"] == 0
+    assert pc.stats["crc"] == 8 * FRAME_LENGTH and pc.stats["decoded"] == 0
     assert pc.decode(arb, data) is not None  # the intact frame still goes through
+
+
+@given(st.data())
+def test_any_mutation_of_a_frame_is_refused(data: st.DataObject) -> None:
+    """Changed bytes, a changed ID, a shorter or longer frame: never decoded (with and without a MAC)."""
+    key = data.draw(st.sampled_from([None, KEY]))
+    pc, dsp = pair(key=key)
+    msg = data.draw(DSP_MSGS)
+    arb, frame = dsp.encode(msg)
+    kind = data.draw(st.sampled_from(["bytes", "id", "length"]))
+    if kind == "bytes":
+        mask = data.draw(st.binary(min_size=FRAME_LENGTH, max_size=FRAME_LENGTH).filter(any))
+        frame = bytes(a ^ b for a, b in zip(frame, mask))
+    elif kind == "id":
+        arb = data.draw(st.integers(0, 0x7FF).filter(lambda a: a != arb))
+    else:
+        frame = data.draw(st.binary(max_size=64).filter(lambda b: len(b) != FRAME_LENGTH).map(lambda b: (frame + b)[:len(b)]))
+    assert pc.decode(arb, frame) is None
+    assert pc.stats["decoded"] == 0
 
 
 def test_crc_binds_the_frame_to_its_id() -> None:
     pc, dsp = pair()
     _, data = pc.encode(CommandFrame(0, 5.0, Valve.A))
     assert dsp.decode(dsp.entries["DspConfig"].arb_id, data) is None
-    assert dsp.stats["bad_crc"] == 1
+    assert dsp.stats["crc"] == 1
 
 
-def test_repeated_and_out_of_order_frames_are_rejected() -> None:
+def test_replayed_late_and_repeated_frames_are_refused() -> None:
     pc, dsp = pair()
     frames = [dsp.encode(SensorFrame(s, 0.1, 2e5, 2e5)) for s in range(6)]
-    got = [pc.decode(*frames[i]) for i in (0, 1, 2, 2, 4, 3, 5)]
-    assert [m.seq if m else None for m in got] == [0, 1, 2, None, 4, None, 5]
-    assert pc.stats["repeated"] == 1
-    assert pc.stats["out_of_order"] == 1
+    got = [pc.decode(*frames[i]) for i in (0, 1, 2, 2, 4, 3, 5, 1)]
+    assert [m.seq if m else None for m in got] == [0, 1, 2, None, 4, None, 5, None]
+    assert pc.stats["replay"] == 3
     assert pc.stats["lost"] == 1  # frame 3 missing when 4 came; its late arrival is not taken
 
 
-def test_seq_unwraps_so_every_lost_frame_is_counted() -> None:
-    pc, dsp = pair()
-    sent = [s for s in range(500) if s % 7 not in (3, 4) and s % 50 not in range(20, 28)]
-    seqs = [pc.decode(*dsp.encode(SensorFrame(s, 0.1, 2e5, 2e5))).seq for s in sent]
-    assert seqs == sent
-    assert pc.stats["lost"] == 499 - len(sent) + 1
+def test_a_replayed_capture_cannot_fill_a_gap() -> None:
+    """The measured attack: frames 0.5 s old replayed into a live stream, some where a frame was lost."""
+    clock = Clock()
+    pc, dsp = pair(clock=clock)
+    capture = []
+    for k in range(500):
+        capture.append(dsp.encode(SensorFrame(k, 0.1, 2e5, 2e5)))
+        clock.t += 0.001
+    for f in capture:
+        pc.decode(*f)
+    accepted = 0
+    for k in range(500, 2000):
+        clock.t += 0.001
+        frame = dsp.encode(SensorFrame(k, 0.2, 2e5, 2e5))
+        if k % 10:  # every tenth live frame is lost: a gap for the replay to fill
+            accepted += pc.decode(*frame) is not None
+        accepted += pc.decode(*capture[k % 500]) is not None
+    assert accepted == 1500 - 150  # the live frames only, none of the 1500 replayed
+    assert pc.stats["replay"] == 1500 and pc.stats["lost"] == 150
+
+
+def test_frames_too_far_ahead_or_too_old_are_refused() -> None:
+    clock = Clock()
+    pc, dsp = pair(clock=clock)
+    assert pc.decode(*dsp.encode(SensorFrame(0, 0.1, 2e5, 2e5))) is not None
+    ts = int(clock.t * 1e6)
+    sensor = 62000 << 103 | 1600 << 122 | 1600 << 135  # x = 0.1 m, 2e5 Pa
+    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 65, ts)) is None  # beyond the window
+    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 64, ts - 100_001)) is None  # 0.1 s old
+    assert (pc.stats["gap"], pc.stats["stale"]) == (1, 1)
+    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 64, ts - 90_000)) is not None
+    assert pc.stats["lost"] == 63
+
+
+def test_a_restarted_sender_is_taken_after_resync_time() -> None:
+    clock = Clock()
+    pc, dsp = pair(clock=clock)
+    assert pc.decode(*dsp.encode(SensorFrame(0, 0.1, 2e5, 2e5))) is not None
+    dsp2 = CanCodec(0x100, 1, "dsp", clock=clock)  # a new session: a new random counter
+    clock.t += 0.01
+    assert pc.decode(*dsp2.encode(SensorFrame(0, 0.1, 2e5, 2e5))) is None  # refused while the old stream lives
+    clock.t += 0.05  # rig.e2e.resync_time without an accepted frame
+    assert pc.decode(*dsp2.encode(SensorFrame(1, 0.1, 2e5, 2e5))) is not None
+    assert pc.stats["resync"] == 2 and pc.fresh["dsp"].syncs == 2
+
+
+def test_mac_refuses_a_forgery_with_a_valid_crc_and_counter() -> None:
+    clock = Clock()
+    pc, dsp = pair(key=KEY, clock=clock)
+    assert dsp.decode(*pc.encode(CommandFrame(1, 1.0, Valve.B))) is not None
+    ts = int(clock.t * 1e6)
+    forged = 1 << 96 | 49500 << 112  # valve A, 9.9 V
+    assert dsp.decode(*craft(pc, "CommandFrame", forged, pc.tx_counter + 1, ts)) is None  # no key: no valid MAC
+    assert dsp.decode(*craft(pc, "CommandFrame", forged, pc.tx_counter + 1, ts, key=bytes(32))) is None  # wrong key
+    assert dsp.stats["mac"] == 2
+    assert dsp.decode(*craft(pc, "CommandFrame", forged, pc.tx_counter + 1, ts, key=KEY)).voltage == pytest.approx(9.9)
+    # without a key on the receiver, a frame that carries a MAC is refused, not taken unchecked
+    plain = CanCodec(0x100, 1, "dsp", clock=clock)
+    assert plain.decode(*pc.encode(CommandFrame(2, 1.0, Valve.B))) is None and plain.stats["mac"] == 1
 
 
 def test_wrong_length_unknown_id_and_wrong_direction() -> None:
     pc, dsp = pair()
     arb, data = dsp.encode(SensorFrame(0, 0.1, 2e5, 2e5))
-    assert pc.decode(arb, data[:7]) is None
+    assert pc.decode(arb, data[:31]) is None
     assert pc.decode(arb, data + b"\0") is None
     assert pc.decode(0x7FF, data) is None
     assert pc.decode(arb + 1, data) is None  # node 2's frame on node 1's codec
@@ -207,11 +303,11 @@ def test_ids_beyond_11_bits_are_refused() -> None:
         CanCodec(0x100, 1, "plc")  # type: ignore[arg-type]
 
 
-def test_heartbeat_ids_per_role_and_counters_per_message() -> None:
+def test_heartbeat_ids_per_role_and_one_counter_per_sender() -> None:
     pc, dsp = pair()
     hb = Heartbeat(1, DspState.ACTIVE, 3.0)
     assert pc.encode(hb)[0] == 0x151 and dsp.encode(hb)[0] == 0x161
-    # rolling counters of non-sequenced messages step per message type
-    counters = [pc.encode(hb)[1][1] & 0xF for _ in range(17)]
-    assert counters == [(2 + k) % 16 for k in range(17)]
-    assert pc.encode(DspConfig(0.1, Valve.B))[1][1] & 0xF == 1
+    start = pc.tx_counter
+    counters = [int.from_bytes(pc.encode(m)[1][4:8], "little") for m in (hb, CommandFrame(0, 1.0, Valve.B), hb)]
+    assert counters == [(start + k) & MASK32 for k in (1, 2, 3)]
+    assert CanCodec(0x100, 1, "pc").tx_counter != CanCodec(0x100, 1, "pc").tx_counter  # random per session

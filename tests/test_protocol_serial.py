@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from hal.messages import CommandFrame, DspState, DspStatus, Fault, Heartbeat, SensorFrame, Status, Valve
 from hal.protocol.e2e import crc16
+from hal.protocol.can_codec import CanCodec
 from hal.protocol.serial_codec import SerialCodec, StreamDecoder, cobs_decode, cobs_encode
 
 
@@ -34,10 +35,12 @@ def test_frame_layout() -> None:
     wire = tx.encode(SensorFrame(3, 0.2, 3e5, 1e5))
     assert wire[0] == 0 and wire[-1] == 0 and 0 not in wire[1:-1]
     record = cobs_decode(wire[1:-1])
-    assert len(record) == 12
+    assert len(record) == 36
     assert int.from_bytes(record[:2], "little") == 0x121
-    assert int.from_bytes(record[10:], "big") == crc16(record[:10])
-    assert record[2:10] == tx.can.encode(SensorFrame(3, 0.2, 3e5, 1e5))[1]  # the CAN frame, unchanged
+    assert int.from_bytes(record[34:], "big") == crc16(record[:34])
+    # the CAN FD frame inside, unchanged: the CAN codec reads it
+    m = CanCodec(0x100, 1, "pc").decode(0x121, record[2:34])
+    assert (m.seq, m.p1, m.p2) == (3, 3e5, 1e5) and m.x == pytest.approx(0.2, abs=1e-6)
 
 
 def test_round_trip_and_chunking() -> None:

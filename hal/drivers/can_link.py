@@ -7,6 +7,10 @@ software filtering is not used: its ``recv(0)`` returns None on a frame it filte
 when more frames wait behind it, and on udp_multicast every bus hears its own frames, so each
 own frame would end a poll early. Own frames heard back are counted as ``echo``, any other
 frame that is not ours as ``unknown_id``.
+
+The protocol's frames are CAN FD (32 bytes, hal.protocol.can_codec): the bus is opened with
+``fd=True``. A receive that fails is an OSError for hal.link (a bus error); a unit python-can
+cannot unpack (a udp_multicast datagram that is not msgpack) is Malformed.
 """
 
 from __future__ import annotations
@@ -15,17 +19,21 @@ import time
 
 import can
 
-from hal.config import CanConfig, RigConfig
-from hal.link import Link, Role
+from hal.config import CanConfig, E2EConfig, RigConfig
+from hal.link import SKIP, Link, Malformed, Role, codec_options
 from hal.protocol.can_codec import CanCodec
 from pneuservo.errors import RigError
 
 class CanLink(Link):
-    def __init__(self, cfg: CanConfig, role: Role = "pc") -> None:
-        codec = CanCodec(cfg.base_id, cfg.node_id, role)
+    seq_modulo = 1 << 32  # Seq of SensorFrame and CommandFrame on the wire
+
+    def __init__(self, cfg: CanConfig, role: Role = "pc", e2e: E2EConfig | None = None) -> None:
+        e2e = e2e or E2EConfig()
+        codec = CanCodec(cfg.base_id, cfg.node_id, role, **codec_options(e2e))
         filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in codec.rx_ids()]
         try:
-            bus = can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters, **cfg.options)
+            bus = can.Bus(interface=cfg.interface, channel=cfg.channel, can_filters=filters,
+                          **{"fd": True, **cfg.options})
         except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
             raise RigError(f"rig.can: cannot open {cfg.interface} bus {cfg.channel!r}: {exc}") from exc
         self._bus = bus
@@ -44,14 +52,16 @@ class CanLink(Link):
         self.channel = cfg.channel
         self._tx_ids = frozenset(e.arb_id for e in codec.entries.values()) - frozenset(codec.rx_ids())
         super().__init__(codec, role)
+        self.max_rx = e2e.max_rx_frames
         self._link_stats["echo"] = 0
 
     @classmethod
     def from_config(cls, rig_cfg: RigConfig, role: Role = "pc", cfg: object = None) -> "CanLink":
-        return cls(rig_cfg.can, role)
+        return cls(rig_cfg.can, role, rig_cfg.e2e)
 
     def _send_raw(self, unit: tuple[int, bytes]) -> None:
-        msg = can.Message(arbitration_id=unit[0], data=unit[1], is_extended_id=False, channel=self.channel)
+        msg = can.Message(arbitration_id=unit[0], data=unit[1], is_extended_id=False, is_fd=True,
+                          bitrate_switch=True, channel=self.channel)
         try:
             self._bus.send(msg, timeout=0)
         except can.CanError as exc:
@@ -61,22 +71,27 @@ class CanLink(Link):
             msg.is_rx = False
             self._logger(msg)
 
-    def _recv_raw(self) -> tuple[int, bytes] | None:
-        bus = self._bus
-        for _ in range(256):  # bounded: a flood of foreign frames cannot hold the loop
-            msg = bus.recv(timeout=0)
-            if msg is None:
-                return None
-            if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.arbitration_id not in self._rx_ids:
-                if msg.arbitration_id in self._tx_ids and not msg.is_extended_id:
-                    self._link_stats["echo"] += 1  # udp_multicast loops our own frames back: expected
-                else:
-                    self.codec.stats["unknown_id"] += 1  # a foreign frame got this far: count it
-                continue
-            if self._logger is not None:
-                self._logger(msg)
-            return msg.arbitration_id, msg.data
-        return None
+    def _recv_raw(self) -> tuple[int, bytes] | object | None:
+        try:
+            msg = self._bus.recv(timeout=0)
+        except can.CanError as exc:
+            cause = exc.__cause__
+            if cause is None or isinstance(cause, OSError):
+                raise OSError(f"{self.channel}: {exc}") from exc
+            raise Malformed(f"{self.channel}: {exc}: {type(cause).__name__}") from exc  # e.g. not msgpack
+        except (ValueError, TypeError) as exc:  # a driver that parses the frame itself
+            raise Malformed(f"{self.channel}: {exc}") from exc
+        if msg is None:
+            return None
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.arbitration_id not in self._rx_ids:
+            if msg.arbitration_id in self._tx_ids and not msg.is_extended_id:
+                self._link_stats["echo"] += 1  # udp_multicast loops our own frames back: expected
+            else:
+                self.codec.stats["unknown_id"] += 1  # a foreign frame got this far: count it
+            return SKIP
+        if self._logger is not None:
+            self._logger(msg)
+        return msg.arbitration_id, msg.data
 
     def fileno(self) -> int | None:
         try:

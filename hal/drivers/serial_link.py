@@ -11,18 +11,23 @@ import select
 
 import serial
 
-from hal.config import RigConfig, SerialConfig
-from hal.link import Link, Role
+from hal.config import E2EConfig, RigConfig, SerialConfig
+from hal.link import Link, Role, codec_options
 from hal.protocol.can_codec import DBC_BASE_ID
 from hal.protocol.serial_codec import SerialCodec
 from pneuservo.errors import RigError
 
-_MAX_BACKLOG = 4096  # bytes: about 0.25 s of a 1 kHz stream
+_MAX_BACKLOG = 4096  # bytes: about 0.1 s of a 1 kHz stream
+_MAX_READ = 1024  # bytes per read: about 25 frames; a poll reads max_rx of these at most
 
 
 class SerialLink(Link):
-    def __init__(self, cfg: SerialConfig, role: Role = "pc", base_id: int = DBC_BASE_ID, node_id: int = 0) -> None:
-        codec = SerialCodec(base_id, node_id, role)
+    seq_modulo = 1 << 32  # Seq of SensorFrame and CommandFrame on the wire
+
+    def __init__(self, cfg: SerialConfig, role: Role = "pc", base_id: int = DBC_BASE_ID, node_id: int = 0,
+                 e2e: E2EConfig | None = None) -> None:
+        e2e = e2e or E2EConfig()
+        codec = SerialCodec(base_id, node_id, role, **codec_options(e2e))
         try:
             port = serial.serial_for_url(cfg.url, baudrate=cfg.baudrate, timeout=0)
         except (serial.SerialException, ValueError, OSError) as exc:
@@ -36,11 +41,12 @@ class SerialLink(Link):
             port.write_timeout = 0  # return after what the port takes now (loop:// would refuse 0)
         self._backlog = b""
         super().__init__(codec, role)
+        self.max_rx = e2e.max_rx_frames
 
     @classmethod
     def from_config(cls, rig_cfg: RigConfig, role: Role = "pc", cfg: object = None) -> "SerialLink":
         # The frames inside are the CAN protocol's, with the same IDs.
-        return cls(rig_cfg.serial, role, rig_cfg.can.base_id, rig_cfg.can.node_id)
+        return cls(rig_cfg.serial, role, rig_cfg.can.base_id, rig_cfg.can.node_id, rig_cfg.e2e)
 
     def _send_raw(self, unit: bytes) -> None:
         data = self._backlog + unit
@@ -59,9 +65,9 @@ class SerialLink(Link):
     def _recv_raw(self) -> bytes | None:
         try:
             n = self._port.in_waiting
-            return self._port.read(n) if n else None
-        except (serial.SerialException, OSError) as exc:
-            raise RigError(f"serial port {self._port.name!r} failed: {exc}") from exc
+            return self._port.read(min(n, _MAX_READ)) if n else None
+        except (serial.SerialException, OSError) as exc:  # a bus error for hal.link: counted
+            raise OSError(f"serial port {self._port.name!r} failed: {exc}") from exc
 
     def fileno(self) -> int | None:
         return self._fd

@@ -1,7 +1,7 @@
-"""Wire protocols: the CAN codec (DBC), the serial codec (COBS + CRC-16) and E2E protection."""
+"""Wire protocols of the PC <-> DSP link: CAN (DBC) and serial (COBS), with E2E protection."""
 
 from hal.protocol.can_codec import CanCodec, load_db
-from hal.protocol.e2e import CounterCheck, crc8, crc16
+from hal.protocol.e2e import Freshness, crc16, crc32_e2e
 from hal.protocol.serial_codec import SerialCodec, StreamDecoder
 
-__all__ = ["CanCodec", "CounterCheck", "SerialCodec", "StreamDecoder", "crc8", "crc16", "load_db"]
+__all__ = ["CanCodec", "Freshness", "SerialCodec", "StreamDecoder", "crc16", "crc32_e2e", "load_db"]

@@ -1,31 +1,39 @@
-"""The CAN protocol: hal.messages <-> (arbitration ID, 8 data bytes), as defined by pneuservo.dbc.
+"""The CAN protocol: hal.messages <-> (arbitration ID, 32 data bytes), as defined by pneuservo.dbc.
 
-The DBC (loaded once with cantools) is the definition. cantools alone decodes a sensor
-frame in about 1.8 us but encodes a command in about 6 us, and neither checks the E2E fields
-and limits nor builds the dataclass; so the codec compiles each message's signals (start bit,
-length, scale, offset, limits) into shift-and-mask layouts over one little-endian 64-bit
-integer, and does the whole job (CRC, counter, range, dataclass) in about 2.5 us either way
-(benchmarks/hal_cost.py). Tests cross-check that cantools and the layouts agree bit for bit.
+The DBC (loaded once with cantools) is the definition. cantools alone is slow (about 6 us to
+encode a command) and checks neither E2E fields nor limits, so the codec compiles each
+message's signals (start bit, length, scale, offset, limits) into shift-and-mask layouts over
+one little-endian integer and does the whole job (CRC, freshness, MAC, range, dataclass)
+itself (benchmarks/hal_cost.py). Tests cross-check that cantools and the layouts agree bit
+for bit.
+
+Frames are CAN FD, 32 bytes: the E2E header of hal.protocol.e2e (CRC-32 with the data ID,
+the sender's 32-bit freshness counter, its timestamp), up to 12 bytes of signals, and an
+8-byte MAC (zero without a key). Classic CAN's 8 bytes cannot hold this: the 1 kHz sensor
+frame alone fills them.
 
 IDs: the DBC holds the IDs for base_id 0x100 and node_id 0. On the bus,
 ``arbitration ID = base_id + (DBC ID - 0x100) + node_id``: each message has a block of 16
-IDs (its offset * 16), one per node. The E2E data ID in the CRC is the arbitration ID
-itself, so a frame is bound to its message, node and base.
+IDs (its offset * 16), one per node. The E2E data ID is the arbitration ID itself, so a
+frame is bound to its message, node and base.
 
-Counters: SensorFrame and CommandFrame carry ``seq`` modulo 16 as their rolling counter; the
-decoder unwraps it into a monotonically increasing seq (the first frame received starts at
-its counter), so a gap in seq is exactly the frames lost. Other messages get a rolling
-counter per message from the encoder.
+SensorFrame and CommandFrame carry their sequence number in full (Seq, 32 bits), so a gap in
+seq is exactly the frames of that message lost; the header's counter is the sender's across
+all its messages and only says that the frame is fresh.
 """
 
 from __future__ import annotations
 
+import binascii
 import functools
+import hmac
+import secrets
+import time
 import importlib.resources
 import math
 import struct
 from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import cantools
 from cantools.database.can import Database
@@ -46,11 +54,15 @@ from hal.messages import (
     Status,
     Valve,
 )
-from hal.protocol.e2e import REPEATED, CounterCheck, crc8_e2e
+from hal.protocol.e2e import GAP, MAC_BYTES, MASK32, REPLAY, STALE, Freshness, crc_init, mac
+
+if TYPE_CHECKING:
+    from hal.config import E2EConfig
 
 DBC_BASE_ID = 0x100
-FRAME_LENGTH = 8
-COUNTER_SHIFT, COUNTER_BITS = 8, 4
+FRAME_LENGTH = 32
+HEADER = ("CRC", "Counter", "Timestamp", "MAC")  # the E2E fields, the codec's own
+_MAC_AT = FRAME_LENGTH - MAC_BYTES
 _F32 = struct.Struct("<f")
 _F32_MAX = 3.4028234663852886e38
 
@@ -153,44 +165,44 @@ class Layout:
         return out
 
 
-# How each dataclass maps onto its DBC signals (CRC and Counter are the codec's own).
+# How each dataclass maps onto its DBC signals (the HEADER fields are the codec's own).
 ToValues = Callable[[Any], tuple]
-FromValues = Callable[[int, list], Message]
+FromValues = Callable[[list], Message]
 _HB = ("State", "Node", "Uptime")
 _MAPS: dict[str, tuple[tuple[str, ...], ToValues, FromValues]] = {
     "SensorFrame": (
-        ("Status", "Position", "P1", "P2"),
-        lambda m: (int(m.status), m.x, m.p1, m.p2),
-        lambda seq, v: SensorFrame(seq, v[1], v[2], v[3], Status(v[0])),
+        ("Seq", "Status", "Position", "P1", "P2"),
+        lambda m: (m.seq & MASK32, int(m.status), m.x, m.p1, m.p2),
+        lambda v: SensorFrame(v[0], v[2], v[3], v[4], Status(v[1])),
     ),
     "CommandFrame": (
-        ("Valve", "Enable", "Voltage"),
-        lambda m: (int(m.valve), 1 if m.enable else 0, m.voltage),
-        lambda seq, v: CommandFrame(seq, v[2], Valve(v[0]), bool(v[1])),
+        ("Seq", "Valve", "Enable", "Voltage"),
+        lambda m: (m.seq & MASK32, int(m.valve), 1 if m.enable else 0, m.voltage),
+        lambda v: CommandFrame(v[0], v[3], Valve(v[1]), bool(v[2])),
     ),
-    "HeartbeatPc": (_HB, lambda m: (int(m.state), m.node, m.uptime), lambda _, v: Heartbeat(v[1], DspState(v[0]), v[2])),
-    "HeartbeatDsp": (_HB, lambda m: (int(m.state), m.node, m.uptime), lambda _, v: Heartbeat(v[1], DspState(v[0]), v[2])),
+    "HeartbeatPc": (_HB, lambda m: (int(m.state), m.node, m.uptime), lambda v: Heartbeat(v[1], DspState(v[0]), v[2])),
+    "HeartbeatDsp": (_HB, lambda m: (int(m.state), m.node, m.uptime), lambda v: Heartbeat(v[1], DspState(v[0]), v[2])),
     "DspStatus": (
         ("State", "Flags", "FaultCode", "RxOk", "RxBad", "WatchdogTrips"),
-        lambda m: (int(m.state), int(m.flags), m.fault_code, m.rx_ok & 0xFFFF, m.rx_bad & 0xFF, m.watchdog_trips & 0xFF),
-        lambda _, v: DspStatus(DspState(v[0]), Status(v[1]), v[3], v[4], v[5], v[2]),
+        lambda m: (int(m.state), int(m.flags), m.fault_code, m.rx_ok & MASK32, m.rx_bad & 0xFFFF, m.watchdog_trips & 0xFF),
+        lambda v: DspStatus(DspState(v[0]), Status(v[1]), v[3], v[4], v[5], v[2]),
     ),
-    "Fault": (("Code", "Value"), lambda m: (m.code, m.value), lambda _, v: Fault(v[0], v[1])),
+    "Fault": (("Code", "Value"), lambda m: (m.code, m.value), lambda v: Fault(v[0], v[1])),
     "DspConfig": (
         ("SafeValve", "ResetFault", "WatchdogTimeout"),
         lambda m: (int(m.safe_valve), 1 if m.reset_fault else 0, m.watchdog_timeout),
-        lambda _, v: DspConfig(v[2], Valve(v[0]), bool(v[1])),
+        lambda v: DspConfig(v[2], Valve(v[0]), bool(v[1])),
     ),
     # Inject is multiplexed on Kind: a float32 magnitude for kinds 0..9, amplitude + frequency for SINE.
     "Inject": (
         ("Kind", "Magnitude", "Duration"),
         lambda m: (int(m.kind), m.magnitude, m.duration),
-        lambda _, v: Inject(InjectKind(v[0]), v[1], v[2]),
+        lambda v: Inject(InjectKind(v[0]), v[1], v[2]),
     ),
     "Inject/SINE": (
         ("Kind", "Amplitude", "Frequency", "Duration"),
         lambda m: (int(m.kind), m.magnitude, m.frequency, m.duration),
-        lambda _, v: Inject(InjectKind(v[0]), v[1], v[3], v[2]),
+        lambda v: Inject(InjectKind(v[0]), v[1], v[3], v[2]),
     ),
 }
 _TYPES: dict[type, str] = {
@@ -208,17 +220,15 @@ DIRECTION = {  # who sends each DBC message (the DBC's transmitter, checked at l
 
 
 class _Entry:
-    """Codec state of one DBC message on this bus: its ID, layouts and per-direction counters."""
+    """Codec state of one DBC message on this bus: its ID, CRC start and layouts."""
 
-    __slots__ = ("name", "arb_id", "mux", "layouts", "to_values", "from_values", "check", "seq", "tx_counter", "seq_counted")
+    __slots__ = ("name", "arb_id", "crc0", "sender", "mux", "layouts")
 
     def __init__(self, m: DbcMessage, arb_id: int) -> None:
         self.name = m.name
         self.arb_id = arb_id
-        self.seq_counted = m.name in ("SensorFrame", "CommandFrame")
-        self.check = CounterCheck(COUNTER_BITS)
-        self.seq: int | None = None
-        self.tx_counter = 0
+        self.crc0 = crc_init(arb_id)
+        self.sender = DIRECTION[m.name]
         mux = [s for s in m.signals if s.is_multiplexer]
         self.mux = _Field(mux[0]) if mux else None
         # layouts[mux value] = (Layout, to_values, from_values); key None when not multiplexed
@@ -236,7 +246,15 @@ class _Entry:
             self.layouts[key] = (Layout(sigs), to_v, from_v)
 
 
+
 Role = Literal["pc", "dsp"]
+
+
+_HEADER_BITS = {"CRC": (0, 32), "Counter": (32, 32), "Timestamp": (64, 32), "MAC": (_MAC_AT * 8, MAC_BYTES * 8)}
+# Refusal reasons, as counted in stats: the E2E checks, then frames that are not ours or not well formed.
+E2E_KEYS = ("crc", "mac", "replay", "gap", "stale")
+MALFORMED_KEYS = ("unknown_id", "wrong_direction", "bad_length", "out_of_range")
+_VERDICT = {REPLAY: "replay", GAP: "gap", STALE: "stale"}
 
 
 class CanCodec:
@@ -245,24 +263,30 @@ class CanCodec:
     ``role`` ('pc' or 'dsp') picks which heartbeat message this side sends and restricts
     decoding to the other side's messages (own-direction frames are counted as
     'wrong_direction'). ``role=None`` decodes everything and sends the PC heartbeat: for
-    tools and tests.
+    tools and tests. ``e2e`` (hal.config.E2EConfig) sets the freshness window and ages;
+    ``key`` turns the MAC on (both sides need the same); ``clock`` [s] stamps and ages frames.
     """
 
-    STAT_KEYS = ("decoded", "encoded", "unknown_id", "wrong_direction", "bad_length", "bad_crc",
-                 "repeated", "out_of_order", "out_of_range", "lost", "resync")  # fmt: skip
+    STAT_KEYS = ("decoded", "encoded", *MALFORMED_KEYS, *E2E_KEYS, "unsynced", "lost", "resync")
 
-    def __init__(self, base_id: int, node_id: int, role: Role | None = None) -> None:
+    def __init__(self, base_id: int, node_id: int, role: Role | None = None, e2e: "E2EConfig | None" = None,
+                 key: bytes | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         if role not in ("pc", "dsp", None):
             raise ValueError(f"role must be 'pc', 'dsp' or None, got {role!r}")
         db = load_db()
         self.base_id, self.node_id, self.role = base_id, node_id, role
+        self.key = key or None
+        self.clock = clock
         self.entries: dict[str, _Entry] = {}
         for m in db.messages:
             arb = base_id + (m.frame_id - DBC_BASE_ID) + node_id
             if not 0 <= arb <= 0x7FF:
                 raise ValueError(f"base_id 0x{base_id:X} + node_id {node_id}: {m.name} gets ID 0x{arb:X}, beyond 11 bits")
-            if m.length != FRAME_LENGTH or [s.lower() for s in m.senders] != [DIRECTION[m.name]]:
-                raise ValueError(f"pneuservo.dbc: {m.name} must be {FRAME_LENGTH} bytes sent by {DIRECTION[m.name]}")
+            header = {s.name: (s.start, s.length) for s in m.signals if s.name in HEADER}
+            if m.length != FRAME_LENGTH or [s.lower() for s in m.senders] != [DIRECTION[m.name]] \
+                    or header != _HEADER_BITS:
+                raise ValueError(f"pneuservo.dbc: {m.name} must be {FRAME_LENGTH} bytes sent by "
+                                 f"{DIRECTION[m.name]} with the E2E header {_HEADER_BITS}")
             self.entries[m.name] = _Entry(m, arb)
         own = role or "pc"
         self._tx: dict[type, _Entry] = {t: self.entries[n] for t, n in _TYPES.items()}
@@ -271,6 +295,11 @@ class CanCodec:
             e.arb_id: e for e in self.entries.values() if role is None or DIRECTION[e.name] != role
         }
         self._own_ids = frozenset(e.arb_id for e in self.entries.values()) - self._rx.keys()
+        # The freshness value: one per sender, from a random start (see hal.protocol.e2e).
+        self.tx_counter = secrets.randbits(32)
+        kw = {} if e2e is None else {"window": e2e.window, "max_age": e2e.max_age,
+                                     "resync_time": e2e.resync_time, "resync_frames": e2e.resync_frames}
+        self.fresh = {side: Freshness(**kw) for side in ("pc", "dsp") if side != role}
         self.stats: dict[str, int] = dict.fromkeys(self.STAT_KEYS, 0)
 
     def rx_ids(self) -> list[int]:
@@ -278,7 +307,7 @@ class CanCodec:
         return sorted(self._rx)
 
     def encode(self, msg: Message, *, strict: bool = True) -> tuple[int, bytes]:
-        """(arbitration ID, 8 bytes) with counter and CRC set.
+        """(arbitration ID, 32 bytes) with counter, timestamp, MAC and CRC set.
 
         A value outside its DBC range raises ValueError; ``strict=False`` saturates to what
         the wire can carry instead, which may still be out of range (the emulated DSP's
@@ -286,15 +315,15 @@ class CanCodec:
         """
         e = self._tx[type(msg)]
         layout, to_values, _ = e.layouts[None] if e.mux is None else e.layouts[int(msg.kind)]
-        raw = layout.pack(to_values(msg), strict)
-        if e.seq_counted:
-            counter = msg.seq & 0xF
-        else:
-            counter = e.tx_counter = (e.tx_counter + 1) & 0xF
-        data = bytearray((raw | counter << COUNTER_SHIFT).to_bytes(FRAME_LENGTH, "little"))
-        data[0] = crc8_e2e(e.arb_id, data)
+        counter = self.tx_counter = (self.tx_counter + 1) & MASK32
+        ts = int(self.clock() * 1e6) & MASK32
+        raw = layout.pack(to_values(msg), strict) | counter << 32 | ts << 64
+        body = raw.to_bytes(FRAME_LENGTH, "little")
+        if self.key is not None:
+            body = body[:_MAC_AT] + mac(self.key, e.arb_id, body[4:_MAC_AT])
+        crc = binascii.crc32(memoryview(body)[4:], e.crc0)
         self.stats["encoded"] += 1
-        return e.arb_id, bytes(data)
+        return e.arb_id, crc.to_bytes(4, "little") + body[4:]
 
     def decode(self, arbitration_id: int, data: bytes) -> Message | None:
         """The message, or None with the reason counted in ``stats``. Never raises on bad input."""
@@ -306,18 +335,27 @@ class CanCodec:
         if len(data) != FRAME_LENGTH:
             stats["bad_length"] += 1
             return None
-        if data[0] != crc8_e2e(arbitration_id, data):
-            stats["bad_crc"] += 1
+        view = memoryview(data)
+        if int.from_bytes(view[:4], "little") != binascii.crc32(view[4:], e.crc0):
+            stats["crc"] += 1
+            return None
+        tag = bytes(view[_MAC_AT:])
+        if self.key is None:
+            if any(tag):  # the sender has a key and we have none: say so rather than accept unchecked
+                stats["mac"] += 1
+                return None
+        elif not hmac.compare_digest(tag, mac(self.key, arbitration_id, bytes(view[4:_MAC_AT]))):
+            stats["mac"] += 1
             return None
         raw = int.from_bytes(data, "little")
-        lost = e.check.check((raw >> COUNTER_SHIFT) & 0xF)
+        fresh = self.fresh[e.sender]
+        lost = fresh.check((raw >> 32) & MASK32, (raw >> 64) & MASK32, self.clock())
         if lost < 0:
-            stats["repeated" if lost == REPEATED else "out_of_order"] += 1
+            stats[_VERDICT.get(lost, "unsynced")] += 1
             return None
         stats["lost"] += lost
-        if e.check.resynced:
+        if fresh.resynced:
             stats["resync"] += 1
-        e.seq = (raw >> COUNTER_SHIFT) & 0xF if e.seq is None else e.seq + lost + 1
         # The counter consumed this frame even if its values are bad: it is rejected, not lost.
         if e.mux is None:
             layout, _, from_values = e.layouts[None]
@@ -332,7 +370,7 @@ class CanCodec:
             stats["out_of_range"] += 1
             return None
         stats["decoded"] += 1
-        return from_values(e.seq, values)
+        return from_values(values)
 
     def receive(self, unit: tuple[int, bytes]) -> list[Message]:
         """Link adapter: one (arbitration_id, data) frame -> [message] or []."""
@@ -348,13 +386,20 @@ class CanCodec:
         key = None if e.mux is None else (raw >> e.mux.shift) & e.mux.mask
         if key not in e.layouts:
             return None
-        out: dict[str, Any] = {"CRC": data[0], "Counter": (raw >> COUNTER_SHIFT) & 0xF}
+        out: dict[str, Any] = {"CRC": raw & MASK32, "Counter": (raw >> 32) & MASK32,
+                               "Timestamp": ((raw >> 64) & MASK32) * 1e-6, "MAC": raw >> (_MAC_AT * 8)}
         out.update((f.name, f.unpack(raw)[0]) for f in e.layouts[key][0].fields)
         return out
 
     def reset_counters(self) -> None:
-        """Forget every receive stream (after a link reopen or a peer reboot)."""
-        for e in self.entries.values():
-            e.check.reset()
-            e.seq = None
+        """Forget every receive stream (after a link reopen): they restart on consecutive frames."""
+        for f in self.fresh.values():
+            f.reset()
 
+
+def refusals(stats: dict[str, int]) -> dict[str, int]:
+    """A link's drop counters grouped by reason: the E2E checks, malformed frames, bus errors."""
+    out = {k: stats.get(k, 0) for k in E2E_KEYS}
+    out["malformed"] = sum(stats.get(k, 0) for k in (*MALFORMED_KEYS, "bad_frames", "malformed"))
+    out["bus_error"] = stats.get("bus_errors", 0)
+    return out

@@ -1,17 +1,19 @@
 """The serial protocol: the CAN codec's frames on a byte stream, COBS-framed with a CRC-16.
 
 On the wire, each frame is ``0x00 | COBS(record) | 0x00`` with
-``record = arbitration ID (2 bytes, little endian) | the 8 CAN data bytes | CRC-16/CCITT-FALSE
-of the first 10 bytes (2 bytes, big endian)``. COBS removes every 0x00 from the record, so 0x00
+``record = arbitration ID (2 bytes, little endian) | the 32 CAN FD data bytes | CRC-16/CCITT-FALSE
+of the first 34 bytes (2 bytes, big endian)``. COBS removes every 0x00 from the record, so 0x00
 only ever delimits; the leading delimiter ends any garbage before the frame, so a frame that
-follows line noise is still decoded. The messages inside, with their counters, CRC-8 and range
+follows line noise is still decoded. The messages inside, with their freshness, CRC-32, MAC and range
 checks, are exactly the CAN codec's: this module only adds the framing.
 
-Bandwidth: 15 bytes per frame, so a 1 kHz stream each way needs at least 150 kbit/s
-(230400 baud or faster, with 10 bits per byte).
+Bandwidth: 39 bytes per frame, so a 1 kHz stream each way needs at least 390 kbit/s
+(460800 baud or faster, with 10 bits per byte; the default is 1 Mbaud).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 from hal.messages import Message
 from hal.protocol.can_codec import DBC_BASE_ID, FRAME_LENGTH, CanCodec, Role
@@ -105,8 +107,9 @@ class StreamDecoder:
 class SerialCodec:
     """Encoder and stream decoder of one side of a serial link (see CanCodec for role)."""
 
-    def __init__(self, base_id: int = DBC_BASE_ID, node_id: int = 0, role: Role | None = None) -> None:
-        self.can = CanCodec(base_id, node_id, role)
+    def __init__(self, base_id: int = DBC_BASE_ID, node_id: int = 0, role: Role | None = None,
+                 **e2e: Any) -> None:
+        self.can = CanCodec(base_id, node_id, role, **e2e)  # e2e, key, clock: see CanCodec
         self.stream = StreamDecoder(self.can)
 
     def encode(self, msg: Message, *, strict: bool = True) -> bytes:

@@ -21,18 +21,17 @@ from typing import IO, Any, Callable
 
 from hal.link import Link
 from hal.messages import DspState, Valve
+from hal.protocol.can_codec import refusals
 from hal.sim.dsp import EmulatedDSP
 
 SPIN = 150e-6  # [s] spun before each deadline; time.sleep wakes up to ~100 us late
 MAX_LAG = 500  # periods behind before the clock re-anchors instead of catching up
-# The codecs' counters of dropped frames (hal.protocol: CanCodec.STAT_KEYS, SerialCodec's).
-DROP_KEYS = ("unknown_id", "wrong_direction", "bad_length", "bad_crc", "repeated", "out_of_order",
-             "out_of_range", "bad_frames")
 
 
 def link_drops(stats: dict[str, int]) -> int:
-    """Frames the link's codec dropped: wrong ID or length, bad CRC, stale counter, out of range."""
-    return sum(stats.get(k, 0) for k in DROP_KEYS)
+    """Frames the link refused (every reason of hal.protocol.can_codec.refusals but bus errors)."""
+    r = refusals(stats)
+    return sum(r.values()) - r["bus_error"]
 
 
 def set_realtime(priority: int) -> None:
@@ -162,7 +161,7 @@ class Server:
             "watchdog_trips": dsp.watchdog_trips, "watchdog_at": self.watchdog_at,
             "applied_max_voltage": self.applied_max_voltage,
             "applied_ticks": {"B": self.applied_ticks[0], "A": self.applied_ticks[1]},
-            "x": dsp.plant.states[0], "link": self.link.stats,
+            "x": dsp.plant.states[0], "refused": refusals(self.link.stats), "link": self.link.stats,
         }
 
 

@@ -138,9 +138,9 @@ class Loop:
             c0 = clock()
             try:
                 sample = rig.read()
-            except RigError as exc:
+            except RigError as exc:  # a sensor time-out, or persistent bus trouble (BusFault: 209, 210)
                 sample = rig.sample
-                drive.fault(t, self.code_rig, str(exc), sample.age)
+                drive.fault(t, getattr(exc, "code", self.code_rig), str(exc), getattr(exc, "value", sample.age))
                 rig.safe()
             if sample.fresh and rig.state == RigState.INACTIVE:
                 rig.activate()  # frames are back after a time-out; the drive decides when to drive
@@ -380,7 +380,7 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
     reason = signal.Signals(flags.signal).name if flags.signal else "duration"
     final = {"reason": reason, "t": t, "state": loop.drive.state.value, "cpu": cpu,
              "rig": {"voltage": loop.rig.last_voltage, "valve": float(loop.rig.last_valve), "state": loop.rig.state.value,
-                     **loop.rig.stats},
+                     **loop.rig.stats, "refused": loop.rig.refusals()},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
              "loop": loop.stats.summary(), "tracking": loop.figures.as_dict(t)}
     loop.ipc.event("stopped", **final)

@@ -44,6 +44,7 @@ from pneuservo.errors import ConfigError
 
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
 STATS_PERIOD = 10.0  # s: the loop_stats log event
+_REFUSED = [name for name, _ in status.RIG].index("refused")
 MAX_IN_FLIGHT = 8  # commands in the loop's pipe at once: a stop sent now waits at most 2-3 cycles
 MAX_WAITING = 32  # requests of one connection waiting for the loop; more are refused
 
@@ -286,7 +287,9 @@ class Service(SocketServer):
     def log_stats(self) -> None:
         stats = self.end.stats
         if stats is not None and stats.cycles:
-            self.log.info("loop_stats", **stats.summary())
+            st = self.end.last_status  # the bus refusals by reason, from the loop's latest snapshot
+            refused = st[1][_REFUSED] if isinstance(st, tuple) else None
+            self.log.info("loop_stats", **stats.summary(), refused=refused)
 
     def write_token(self) -> None:
         """The browser view's command token (pneuservo.view.token), new at each start."""

@@ -51,6 +51,7 @@ RIG: tuple[tuple[str, Callable[[Any], Any]], ...] = (
     ("state", lambda r: r.state.value),
     ("voltage", lambda r: r.last_voltage),
     ("valve", lambda r: float(r.last_valve)),
+    ("refused", lambda r: r.refusals()),  # frames refused by reason: crc, mac, replay, gap, stale, malformed, bus_error
 )
 
 _DRIVE_NAMES = tuple(name for name, _ in DRIVE)

@@ -44,6 +44,8 @@ class FaultCode(enum.IntEnum):
     DSP_REBOOTED = 206
     DSP_FAULT = 207  # value: the DSP's fault code (DspStatus.fault_code)
     DSP_CMD_REJECTED = 208
+    BUS_ERROR = 209  # external (hal.rig.BusFault): the bus failed persistently; value: seconds of errors
+    E2E_REFUSED = 210  # external (hal.rig.BusFault): frames refused while sensor frames go missing; value: refused
     END_POSITION = 301  # value: measured position [m]
     FOLLOWING_ERROR = 302  # value: x_ref - x [m]
     REFERENCE_CLIPPED = 303  # value: the unclipped reference [m]
@@ -140,7 +142,8 @@ _FIXED_LEVELS = {
     FaultCode.DSP_FAULT: FaultLevel.DISABLE, FaultCode.DSP_CMD_REJECTED: FaultLevel.WARNING,
     FaultCode.REFERENCE_CLIPPED: FaultLevel.WARNING, FaultCode.NOT_FINITE: FaultLevel.DISABLE,
     FaultCode.OVERRUN_RATE: FaultLevel.STOP, FaultCode.RIG_ERROR: FaultLevel.DISABLE,
-    FaultCode.INTERNAL: FaultLevel.DISABLE,
+    FaultCode.INTERNAL: FaultLevel.DISABLE, FaultCode.BUS_ERROR: FaultLevel.DISABLE,
+    FaultCode.E2E_REFUSED: FaultLevel.DISABLE,
 }
 
 _OVERRUN_BUCKETS = 10
