@@ -108,9 +108,12 @@ def test_without_socket_every_candidate_is_tried_in_order_and_named(capsys, tmp_
                    f"{tmp_path}/run/pneuservo.sock (no such file), {tmp_path}/tmp/pneuservo-{os.getuid()}.sock (no such file)\n")
 
 
-def test_render_is_readable():
-    lines = ctl.render({"state": "fault", "x": 0.123456789, "active_faults": ["end_position"],
-                        "loop": {"overruns": 0, "p99": 2.5e-05},
-                        "faults": [{"code": 301, "level": "stop", "message": "x > x_max"}], "none": []})
-    assert lines == ["state: fault", "x: 0.123457", "active_faults: end_position", "loop:", "  overruns: 0",
-                     "  p99: 2.5e-05", "faults:", "  - code=301, level=stop, message=x > x_max", "none: -"]
+def test_render_is_readable_with_units():
+    st = {"state": "fault", "x": 0.123456789, "target": None, "u": 25000.0, "active_faults": ["end_position"],
+          "loop": {"overruns": 0, "wake_p99": 2.5e-05},
+          "faults": [{"code": 301, "level": "stop", "message": "x > x_max"}], "none": []}
+    assert ctl.render(st) == [
+        "state: fault", "x: 0.123457 m", "target: -", "u: 25000 Pa gauge", "active_faults: end_position", "loop:",
+        "  overruns: 0", "  wake_p99: 2.5e-05 s", "faults:", "  - code=301, level=stop, message=x > x_max", "none: -"]
+    assert ctl.render(st, human=True)[1:4] == ["x: 123.457 mm", "target: -", "u: 0.25 bar gauge"]
+    assert ctl.render(st, human=True)[7] == "  wake_p99: 0.025 ms"

@@ -137,9 +137,10 @@ def test_ctl_move_moves_the_piston_and_sighup_reloads(rundir):
         target = x0 + 0.06
         reply = ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--dwell", "0.05", "--wait",
                     "--wait-timeout", "20")
-        assert reply["ok"]
-        st = wait_for(rundir, proc, lambda s: s.get("motion_done"))
-        assert st["x"] == pytest.approx(target, abs=0.002)
+        assert reply["ok"] and reply["result"]["motion_done"] is False  # the move's reply: it has just begun
+        st = ctl(rundir, "status")["result"]  # --wait returned: the motion is done now, not later
+        assert st["motion_done"] and st["mode"] == "move" and st["target"] == target
+        assert st["x"] == pytest.approx(target, abs=0.002) and st["rig"]["x"] == pytest.approx(target, abs=0.002)
         assert st["loop"]["cycles"] > 0 and "wake_p99" in st["loop"]
         refused = ctl(rundir, "move", "0.4", ok=False)  # beyond the software end position
         assert not refused["ok"] and "move" in refused["error"]

@@ -1,8 +1,11 @@
 """Command a running daemon over its Unix socket (status, enable, move, gains, record, ...).
 
 Positions in m (absolute, from the chamber-1 end), speeds in m/s, times in s: SI, as in
-the config. The daemon validates every request; a refusal prints its one-line reason and
-exits 1. Exit 2 if the daemon cannot be reached. --json prints the daemon's raw reply.
+the config; replies are shown with their units (--human: mm, bar and ms). The daemon
+validates every request; a refusal prints its one-line reason and exits 1. Exit 2 if the
+daemon cannot be reached. --json prints the daemon's raw reply. move --wait returns once
+the reference has finished and the piston has stayed within --tolerance of the target
+for --dwell.
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the daemon's socket (default: --config's daemon.socket, else the standard places "
                         "in the order pneuservo run binds them: $XDG_RUNTIME_DIR, /run/pneuservo, /tmp)")
     p.add_argument("--config", metavar="FILE", help="config file to take daemon.socket from")
-    p.add_argument("--json", action="store_true", help="print the raw JSON reply")
+    p.add_argument("--json", action="store_true", help="print the raw JSON reply (SI units, null for none)")
+    p.add_argument("--human", action="store_true", help="show lengths in mm, pressures in bar, times in ms "
+                                                          "(default: SI units, m, Pa, s)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout (default 5 s)")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     for name in ("status", "enable", "disable", "quick-stop", "reset-fault", "reset-estimates", "faults", "reload"):
@@ -134,29 +139,41 @@ class Client:
         self.sock.close()
 
 
-def fmt(value: Any) -> str:
+# --human: the SI unit of a field -> (shown unit, factor)
+HUMAN = {"m": ("mm", 1e3), "m/s": ("mm/s", 1e3), "m/s^2": ("mm/s^2", 1e3), "Pa gauge": ("bar gauge", 1e-5),
+         "s": ("ms", 1e3)}
+
+
+def fmt(value: Any, unit: str | None = None, human: bool = False) -> str:
     if value == "" or value is None:
         return "-"
-    if isinstance(value, float):
-        return f"{value:.6g}" if math.isfinite(value) else str(value)
-    return str(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return str(value)
+    if unit and human and unit in HUMAN:
+        unit, factor = HUMAN[unit]
+        value = value * factor
+    text = f"{value:.6g}" if isinstance(value, float) else str(value)
+    return f"{text} {unit}" if unit else text
 
 
-def render(result: Any, indent: str = "") -> list[str]:
-    """Readable lines: 'key: value', nested mappings indented, lists of records one a line."""
+def render(result: Any, indent: str = "", human: bool = False, section: str = "") -> list[str]:
+    """Readable lines: 'key: value unit', nested mappings indented, lists of records one a line.
+    Units are SI (pneuservo.daemon.status.unit); human shows mm, bar and ms instead."""
+    from pneuservo.daemon.status import unit
+
     lines: list[str] = []
     if isinstance(result, dict):
         for k, v in result.items():
             if isinstance(v, dict) and v:
                 lines.append(f"{indent}{k}:")
-                lines += render(v, indent + "  ")
+                lines += render(v, indent + "  ", human, k)
             elif isinstance(v, list) and v and all(isinstance(i, dict) for i in v):
                 lines.append(f"{indent}{k}:")
                 lines += [f"{indent}  - " + ", ".join(f"{a}={fmt(b)}" for a, b in i.items()) for i in v]
             elif isinstance(v, list):
                 lines.append(f"{indent}{k}: {', '.join(fmt(i) for i in v) or '-'}")
             else:
-                lines.append(f"{indent}{k}: {fmt(v)}")
+                lines.append(f"{indent}{k}: {fmt(v, unit(section, k), human)}")
     else:
         lines.append(f"{indent}{fmt(result)}")
     return lines
@@ -204,7 +221,7 @@ def _run(client: Client, args: argparse.Namespace) -> int:
     if args.json:
         sys.stdout.write(line.decode(errors="replace"))
     else:
-        print("\n".join(render(reply.get("result") or {"ok": True})))
+        print("\n".join(render(reply.get("result") or {"ok": True}, human=args.human)))
     if args.cmd == "move" and args.wait:
         done, why = wait_motion(client, args.wait_timeout)
         if not done:

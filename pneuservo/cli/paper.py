@@ -84,7 +84,7 @@ def fmt(v, scale=1.0, digits=3) -> str:
 
 def spread_lines(rows: list[tuple[str, str, int, dict]]) -> list[str]:
     """Median and worst over the seeds, per case and controller, of the nonlinear-plant claims."""
-    lines = ["", "## The nonlinear-plant claims over sensor-noise seeds", "",
+    lines = ["", "## The claims on the nonlinear plant, over sensor-noise seeds", "",
              f"Seeds {paper.SEEDS[0]}-{paper.SEEDS[-1]}, estimated feedback: stick-slip makes the settled error "
              "depend on where the piston sticks, so the median and the worst seed are given.", "",
              "| case | controller | metric | median | worst | seeds within the claim's bound |", "|---|---|---|---|---|---|"]
@@ -127,7 +127,7 @@ def write_report(out: Path, results: dict, claims: list[paper.Claim], spread: li
              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.", "",
              "Errors are against the true piston position. RMS and max error over the second half of each run "
              "(Fig. 11: after the impulse); steady-state error: mean |e| over the last 10 %.", "",
-             "## The issue's claims", "", "| claim | measured | bound | holds |", "|---|---|---|---|"]
+             "## What the paper claims, measured here", "", "| claim | measured | bound | holds |", "|---|---|---|---|"]
     for c in claims:
         rel = ">=" if c.at_least else "<="
         lines.append(f"| {c.text} | {c.value:.4g} | {rel} {c.bound:g} | {'yes' if c.holds else 'NO'} |")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,9 @@ from pneuservo import config as config_mod
 from pneuservo import metrics, sim, trajectory
 from pneuservo.cli.main import add_config_arguments, output_file
 from pneuservo.errors import CommandError
+
+
+TITLE_WIDTH = 80  # characters of the PNG title per line: what fits 8 in at 10 pt
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -80,7 +84,7 @@ def plot(path: str | Path, result: sim.Run, title: str) -> None:
     ax[2].set_xlabel("t [s]")
     for a in ax:
         a.grid(True, alpha=0.3)
-    fig.suptitle(title)
+    fig.suptitle(textwrap.fill(title, TITLE_WIDTH), fontsize=10)  # a long spec wraps instead of clipping
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -371,6 +371,7 @@ class Drive:
         self.tolerance, self.dwell = opt["tolerance"], opt["dwell"]
         self._band_since = math.nan
         self.gen.start(t, traj, Mode.MOVE, target)
+        self.out.motion_done = False  # until a step sees it done: the reply and the next status say so
         return {**self.status(), "duration": traj.duration}
 
     def _cmd_trajectory(self, t: float, name: str, args: dict) -> dict:
@@ -391,6 +392,7 @@ class Drive:
         self.tolerance, self.dwell = self.cfg.drive.tolerance, self.cfg.drive.dwell
         self._band_since = math.nan
         self.gen.start(t, traj, Mode.TRAJECTORY)
+        self.out.motion_done = False
         return self.status()
 
     def _cmd_controller(self, t: float, name: str, args: dict) -> dict:

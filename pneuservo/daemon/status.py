@@ -54,6 +54,20 @@ RIG: tuple[tuple[str, Callable[[Any], Any]], ...] = (
     ("refused", lambda r: r.refusals()),  # frames refused by reason: crc, mac, replay, gap, stale, malformed, bus_error
 )
 
+# The SI unit of each field that has one, for `ctl status` (a field not listed is a count, a
+# flag or a name). Loop latencies ("wake_p99", ...) are in s.
+UNITS: dict[str, str] = {"x": "m", "x_ref": "m", "target": "m", "u": "Pa gauge", "x1": "m", "x2": "m/s",
+                         "x3": "m/s^2", "age": "s", "voltage": "V", "duration": "s"}
+LATENCY = ("_p50", "_p99", "_p999", "_max")
+
+
+def unit(section: str, name: str) -> str | None:
+    """The SI unit of status field ``name`` in ``section`` ('' for the top level, 'rig', 'loop')."""
+    if section == "loop":
+        return "s" if name.endswith(LATENCY) else None
+    return UNITS.get(name)
+
+
 _DRIVE_NAMES = tuple(name for name, _ in DRIVE)
 _DRIVE_GET = tuple(get for _, get in DRIVE)
 _RIG_NAMES = tuple(name for name, _ in RIG)
