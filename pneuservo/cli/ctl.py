@@ -56,9 +56,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     gains = sub.add_parser("gains", help=COMMANDS["gains"].doc)
     gains.add_argument("kind")
     gains.add_argument("values", nargs="+", metavar="NAME=VALUE", help="value in YAML syntax, e.g. k1=80")
-    rec = sub.add_parser("record", help=COMMANDS["record"].doc)
+    from pneuservo.daemon.telemetry import RECORD_RULE
+
+    rec = sub.add_parser("record", help=COMMANDS["record"].doc,
+                         description=f"{COMMANDS['record'].doc}. Paths: {RECORD_RULE}, as for pneuservo run --record.")
     rec.add_argument("action", choices=("start", "stop"))
-    rec.add_argument("path", nargs="?", help="recording file (relative: under telemetry.directory)")
+    rec.add_argument("path", nargs="?", help="recording file inside telemetry.directory "
+                                             "(default: run-YYYYmmdd-HHMMSS.npy)")
 
 
 def request_args(args: argparse.Namespace) -> dict[str, Any]:
