@@ -214,7 +214,8 @@ def test_trajectory_runs_relative_and_a_ramp_brakes_at_the_end_position(bench):
     b.cmd("trajectory", spec="ramp:slope=0.2")
     b.run(1500)
     ref = b.drive.gen.ref
-    assert 0.294 <= ref.x <= 0.295 and ref.v == 0.0  # braked in time, at the quick-stop rate
+    # braked in time, at the quick-stop rate, to a stop drive.brake_margin (5 mm) inside the end position
+    assert 0.280 <= ref.x <= 0.290 and ref.v == 0.0
     assert max(row[1] for row in b.log) < 0.295 + 0.001 and abs(b.rig.sample.x - ref.x) < 0.001
     rec = b.drive.faults[-1]
     assert rec.code is F.REFERENCE_CLIPPED and rec.level is FaultLevel.WARNING

@@ -53,13 +53,13 @@ def test_one_frame_jump_is_rejected_counted_and_u_does_not_follow(bench):
 
 def test_persistent_jump_faults_106_within_four_periods(bench):
     b = bench().enabled()
-    t_inj = b.t
     b.inject(InjectKind.JUMP, 0.02)
     out = b.run(100, until=lambda o: o.state is S.FAULT)
     assert out.state is S.FAULT and out.fault == F.POSITION_JUMP and not out.active
     dt = b.cfg.loop.period
-    # the DSP applies the injection at its next tick; jump_count = 3 rejections in a row
-    assert fault_time(b, F.POSITION_JUMP) - t_inj <= (b.cfg.safety.jump_count + 1) * dt + 1e-9
+    # jump_count = 3 rejected readings in a row, the first in the period of the injection
+    assert b.since(F.POSITION_JUMP) <= b.cfg.safety.jump_count * dt + 1e-9
+    assert max(b.safe_after()) <= (b.cfg.safety.jump_count + 1) * dt + 1e-9
     rec = b.drive.faults[-1]
     assert rec.value == pytest.approx(0.02, abs=1e-3) and "position_jump" in rec.message
     # the reading is believed after reset-fault: the operator says the jump is real
@@ -87,11 +87,11 @@ def test_stuck_sensor_while_moving_faults_103_within_50_ms(bench, spec):
     b = bench().enabled()
     b.cmd("trajectory", spec=spec)
     b.run(100)  # well into the motion
-    t_inj = b.t
     b.inject(InjectKind.STUCK)
     out = b.run(300, until=lambda o: o.state is S.FAULT)
     assert out.state is S.FAULT and out.fault == F.SENSOR_STUCK and not out.active
-    assert fault_time(b, F.SENSOR_STUCK) - t_inj <= 0.050
+    assert b.since(F.SENSOR_STUCK) <= 0.050
+    assert max(b.safe_after()) <= 0.050 + b.dt
 
 
 def test_stuck_detector_needs_the_reference_to_travel():

@@ -23,6 +23,7 @@ from typing import Any, Literal, Mapping
 from pneuservo import trajectory
 from pneuservo.config.schema import Config, ControllerConfig, ControllerKind
 from pneuservo.config.typed import BuildError, Invalid, build, spec, to_dict
+from pneuservo.daemon.reference import Extent
 from pneuservo.errors import CommandError
 
 MAX_POSITION = 10.0  # m: no rig is longer; the drive checks the real software end positions
@@ -173,6 +174,7 @@ def make_command(name: Any, args: Any = None, cfg: Config | None = None) -> Comm
     if name == "trajectory":
         try:
             values["trajectory"] = trajectory.parse(built.spec)
+            values["extent"] = Extent.of(values["trajectory"], cfg.loop.period if cfg is not None else 1e-3)
         except (OverflowError, ValueError, TypeError, RecursionError, OSError) as exc:
             raise CommandError(f"trajectory: {built.spec[:60]!r}: {exc}") from None
     elif name == "gains":
@@ -221,7 +223,7 @@ def parse_request(line: bytes | str, max_len: int, cfg: Config | None = None) ->
 
 def wire_args(cmd: Command) -> dict:
     """The JSON arguments that parse back to ``cmd`` (the inverse of make_command)."""
-    args = {k: v for k, v in cmd.args.items() if v is not None and k not in ("trajectory", "gains")}
+    args = {k: v for k, v in cmd.args.items() if v is not None and k not in ("trajectory", "gains", "extent")}
     return jsonable(args)
 
 

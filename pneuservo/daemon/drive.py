@@ -31,7 +31,7 @@ from pneuservo.actuation import Holding, ValveSelector
 from pneuservo.config.typed import Invalid, spec, to_dict
 from pneuservo.control.base import Reference
 from pneuservo.daemon import status
-from pneuservo.daemon.reference import Mode, ReferenceGenerator, horizon
+from pneuservo.daemon.reference import Extent, Mode, ReferenceGenerator
 from pneuservo.daemon.supervisor import (BLOCKS_ENABLE, BLOCKS_RESET, FaultCode, FaultLevel, FaultRecord,
                                          Supervisor)
 from pneuservo.errors import CommandError
@@ -60,6 +60,18 @@ class DriveConfig:
     jmax: float = spec(50.0, gt=0, unit="m/s^3", doc="move default")
     tolerance: float = spec(0.001, gt=0, unit="m", doc="motion-complete band (move default)")
     dwell: float = spec(0.05, ge=0, unit="s", doc="time inside the band (move default)")
+    v_limit: float = spec(1.0, gt=0, le=20, unit="m/s",
+                          doc="the axis's velocity limit: a trajectory or move demanding more is refused")
+    a_limit: float = spec(25.0, gt=0, le=1000, unit="m/s^2",
+                          doc="the axis's acceleration limit (the docs' 20 mm 5 Hz chirp needs 19.7)")
+    brake_margin: float = spec(0.005, ge=0, le=0.1, unit="m",
+                               doc="a ramp is braked to a stop this far inside the software end position")
+
+    def check(self) -> None:
+        if self.vmax > self.v_limit:
+            raise Invalid("vmax", f"the move default {self.vmax} m/s is over v_limit {self.v_limit} m/s")
+        if self.amax > self.a_limit:
+            raise Invalid("amax", f"the move default {self.amax} m/s^2 is over a_limit {self.a_limit} m/s^2")
 
 
 @dataclass(slots=True)
@@ -105,7 +117,7 @@ class Drive:
         self.faults: list[FaultRecord] = self.supervisor.history
         d = cfg.drive
         self.gen = ReferenceGenerator(cfg.safety.x_min, cfg.safety.x_max, d.quick_stop_deceleration,
-                                      d.quick_stop_jerk)
+                                      d.quick_stop_jerk, d.brake_margin)
         self.rel = Reference()  # the controller's reference: relative to x0
         self.out = DriveOutput()
         self.state = DriveState.INIT
@@ -158,7 +170,9 @@ class Drive:
         active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
         u_raw = 0.0
         if active:
-            ref = self.gen.sample(t, dt)
+            gen = self.gen
+            gen.xm, gen.vm = self.x1, self.x2  # the measured motion, for braking at an end position
+            ref = gen.sample(t, dt)
             rel = self.rel
             rel.x, rel.v, rel.a, rel.j = ref.x - self.x0, ref.v, ref.a, ref.j
             u_raw = self.controller.update(t, dt, self.x1 - self.x0, self.x2, self.x3, rel)
@@ -364,6 +378,9 @@ class Drive:
         d = self.cfg.drive
         opt = {k: float(args[k]) if args.get(k) is not None else getattr(d, k)
                for k in ("vmax", "amax", "jmax", "tolerance", "dwell")}
+        if opt["vmax"] > d.v_limit or opt["amax"] > d.a_limit:
+            raise CommandError(f"{name}: vmax {opt['vmax']:g} m/s, amax {opt['amax']:g} m/s^2: over the axis's "
+                               f"drive.v_limit {d.v_limit:g} m/s or drive.a_limit {d.a_limit:g} m/s^2")
         try:
             traj = Move(distance=target - self.gen.ref.x, vmax=opt["vmax"], amax=opt["amax"], jmax=opt["jmax"])
         except Invalid as exc:
@@ -381,19 +398,21 @@ class Drive:
             from pneuservo import trajectory
 
             traj = trajectory.parse(args["spec"])
-        base, span = self.gen.ref.x, horizon(traj)
-        if span is not None:
-            probe = Reference()
-            n = 400
-            for i in range(n + 1):
-                x = base + traj.sample_into(span * i / n, probe).x
-                if not self.supervisor.target_allowed(x):
-                    raise CommandError(self.supervisor.refuse_target(f"{name}: {traj.to_spec()}", x))
+        why = self.trajectory_refusal(name, args, traj, self.gen.ref.x)
+        if why:
+            raise CommandError(why)
         self.tolerance, self.dwell = self.cfg.drive.tolerance, self.cfg.drive.dwell
         self._band_since = math.nan
         self.gen.start(t, traj, Mode.TRAJECTORY)
         self.out.motion_done = False
         return self.status()
+
+    def trajectory_refusal(self, name: str, args: dict, traj: Any, base: float) -> str:
+        """Why the trajectory command cannot start from ``base`` [m], or ''."""
+        ext = args.get("extent") or Extent.of(traj, self.dt)  # the service computes it, off the loop
+        c, d = self.cfg.safety, self.cfg.drive
+        why = ext.refusal(base, c.x_min, c.x_max, d.v_limit, d.a_limit)
+        return f"{name}: {traj.to_spec()}: refused: {why}" if why else ""
 
     def _cmd_controller(self, t: float, name: str, args: dict) -> dict:
         kind = args["kind"]
@@ -432,7 +451,7 @@ class Drive:
                 ctrl.set_gains(gains)
         self.supervisor.configure(cfg.safety, limits)
         self.gen.limits(cfg.safety.x_min, cfg.safety.x_max, cfg.drive.quick_stop_deceleration,
-                        cfg.drive.quick_stop_jerk)
+                        cfg.drive.quick_stop_jerk, cfg.drive.brake_margin)
         self.cfg = dataclasses.replace(cfg, estimator=self.cfg.estimator)
 
     def active_faults(self) -> list[FaultRecord]:

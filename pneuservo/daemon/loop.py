@@ -105,6 +105,7 @@ class Loop:
         self.telemetry = ipc.telemetry  # None: the daemon runs without a ring
         self.ready = False
         self.exit_code = 0
+        self.refused = ""  # why a start-up command (--enable, --trajectory) was refused
         self.pending: list[Command] = []  # start-up commands (--enable, --trajectory), sent once the rig answers
         self.t_pending = 0.0
         self.code_rig = int(FaultCode.RIG_ERROR)
@@ -173,6 +174,9 @@ class Loop:
                 self._on_ready(t)
             if self.pending:
                 self._start_up(t)
+                if self.refused:
+                    self.exit_code = 2
+                    break
             if n % status_every == 0:
                 if self.ipc.peer_closed:  # the service died: no commands, no telemetry: stop safely
                     self.exit_code = 1
@@ -247,12 +251,20 @@ class Loop:
             return
         cmd = self.pending[0]
         try:
+            if cmd.name == "enable":  # the trajectory that follows is checked first: no enable for it
+                for nxt in self.pending[1:]:
+                    if nxt.name == "trajectory" and self.drive.state is DriveState.DISABLED:
+                        why = self.drive.trajectory_refusal(nxt.name, nxt.args, nxt.args["trajectory"], self.drive.x)
+                        if why:
+                            raise CommandError(why)
             result = self.drive.command(t, cmd)
         except CommandError as exc:
-            if t - self.t_pending < ENABLE_TIMEOUT:
-                return
+            if cmd.name == "enable" and self.drive.state is DriveState.INIT and t - self.t_pending < ENABLE_TIMEOUT:
+                return  # still waiting for the first valid sample
+            # a refused start-up command ends the run (safe output, exit 2): nothing else is sent
             self.ipc.event("startup_command_refused", command=cmd.name, error=str(exc))
             self.pending.clear()
+            self.refused = str(exc)
             return
         self.ipc.event("startup_command", command=cmd.name, result=result)
         self.pending.pop(0)
@@ -354,6 +366,8 @@ def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = Tru
         notify.close()
         if lock is not None:
             os.close(lock)
+    if code == 2:
+        raise CommandError(f"start-up refused, the rig was put in its safe state: {loop.refused}")
     if code:
         raise ipc.ServiceError("the service process died: the rig was put in its safe state and the loop stopped")
     return code
@@ -377,7 +391,7 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
         loop.rig.deactivate()
         loop.rig.safe()
     loop.push_final(t + loop.timer.period * 1e-9)
-    reason = signal.Signals(flags.signal).name if flags.signal else "duration"
+    reason = signal.Signals(flags.signal).name if flags.signal else "refused" if loop.refused else "duration"
     final = {"reason": reason, "t": t, "state": loop.drive.state.value, "cpu": cpu,
              "rig": {"voltage": loop.rig.last_voltage, "valve": float(loop.rig.last_valve), "state": loop.rig.state.value,
                      **loop.rig.stats, "refused": loop.rig.refusals()},

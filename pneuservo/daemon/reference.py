@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import enum
 import math
+from dataclasses import dataclass
 
 from pneuservo.control.base import Reference
 from pneuservo.trajectory import Trajectory
@@ -50,16 +51,74 @@ def horizon(traj: Trajectory) -> float | None:
     return None
 
 
+@dataclass(frozen=True)
+class Extent:
+    """What a trajectory demands over its whole duration, relative to its start: the lowest
+    and highest position [m] (None when unbounded: a ramp), the largest |v| [m/s] and |a|
+    [m/s^2], each with the time it occurs [s]. Computed once, where a command is validated
+    (not in the loop's cycle); ``refusal`` is the cheap check against a base position."""
+
+    lo: tuple[float, float] | None
+    hi: tuple[float, float] | None
+    v: tuple[float, float]
+    a: tuple[float, float]
+
+    @classmethod
+    def of(cls, traj: Trajectory, dt: float) -> "Extent":
+        """Sampled every period dt (at most MAX_SAMPLES points) over the whole duration (one
+        period of a sine). A step's jump has no derivative to check (the controller follows
+        it at its own limits); an unbounded trajectory has its v and a checked over its first
+        second after it starts, and is braked before the end positions instead."""
+        span = horizon(traj)
+        bounded = span is not None
+        if span is None:
+            span = getattr(traj, "time", 0.0) + 1.0
+        n = max(2, min(MAX_SAMPLES, int(span / dt) + 1))
+        probe = Reference()
+        lo, hi, v, a = (math.inf, 0.0), (-math.inf, 0.0), (0.0, 0.0), (0.0, 0.0)
+        for i in range(n + 1):
+            t = span * i / n
+            traj.sample_into(t, probe)
+            x, av, aa = probe.x, abs(probe.v), abs(probe.a)
+            if x < lo[0]:
+                lo = (x, t)
+            if x > hi[0]:
+                hi = (x, t)
+            if av > v[0]:
+                v = (av, t)
+            if aa > a[0]:
+                a = (aa, t)
+        return cls(lo if bounded else None, hi if bounded else None, v, a)
+
+    def refusal(self, base: float, x_min: float, x_max: float, v_limit: float, a_limit: float) -> str:
+        """Why the trajectory started at ``base`` [m] cannot run, or '' if it can."""
+        for ext in (self.lo, self.hi):
+            if ext is not None and not x_min <= base + ext[0] <= x_max:
+                return (f"position {base + ext[0]:.6g} m at t = {ext[1]:.4g} s is outside the software end "
+                        f"positions [{x_min:.6g}, {x_max:.6g}] m")
+        if self.v[0] > v_limit:
+            return f"velocity {self.v[0]:.4g} m/s at t = {self.v[1]:.4g} s is over drive.v_limit {v_limit:g} m/s"
+        if self.a[0] > a_limit:
+            return (f"acceleration {self.a[0]:.4g} m/s^2 at t = {self.a[1]:.4g} s is over drive.a_limit "
+                    f"{a_limit:g} m/s^2")
+        return ""
+
+
+MAX_SAMPLES = 200_000  # a trajectory's extent costs at most this many samples (about 0.3 s)
+
+
 class ReferenceGenerator:
     """The absolute reference: hold, a move or trajectory from a base position, or a stop.
 
-    A trajectory heading for a software end position is braked in time by a jerk-limited
-    stop at (D, J) and then held there (``clipped`` is set for that cycle). As a backstop the
-    reference is clipped at the end positions (v, a, j zeroed), except toward a base that
-    already lies outside, so that enabling at an end stop is still bumpless.
+    A trajectory checked whole before it started (``check_trajectory``) stays inside by
+    itself. One that could not be (a ramp: ``braked``) is braked in time by a jerk-limited
+    stop at (D, J) that ends ``margin`` inside the end position ahead, planned from the
+    reference's motion and the measured one (whichever would reach further), and then
+    held there (``clipped`` is set for that cycle). As a backstop the reference is clipped at
+    the end positions (v, a, j zeroed).
     """
 
-    def __init__(self, x_min: float, x_max: float, D: float, J: float) -> None:
+    def __init__(self, x_min: float, x_max: float, D: float, J: float, margin: float = 0.0) -> None:
         self.ref = Reference()
         self.mode = Mode.HOLD
         self.traj: Trajectory | None = None
@@ -69,11 +128,15 @@ class ReferenceGenerator:
         self.finished = True
         self.clipped = False
         self.then_hold = False  # a stop that ends in HOLD (braking at an end position)
-        self.limits(x_min, x_max, D, J)
+        self.braked = False  # the trajectory's extent was not checked: brake before the limits
+        self.xm = math.nan  # the measured position [m] and velocity [m/s], set by the drive
+        self.vm = 0.0
+        self.limits(x_min, x_max, D, J, margin)
 
-    def limits(self, x_min: float, x_max: float, D: float, J: float) -> None:
-        """End positions [m] and the braking deceleration D [m/s^2] and jerk J [m/s^3]."""
-        self.x_min, self.x_max, self.D_brake, self.J_brake = x_min, x_max, D, J
+    def limits(self, x_min: float, x_max: float, D: float, J: float, margin: float = 0.0) -> None:
+        """End positions [m], the braking deceleration D [m/s^2] and jerk J [m/s^3], and how
+        far inside the end positions [m] a braked stop ends."""
+        self.x_min, self.x_max, self.D_brake, self.J_brake, self.margin = x_min, x_max, D, J, margin
         self.lo, self.hi = min(x_min, self.base), max(x_max, self.base)
 
     def hold(self, x: float) -> None:
@@ -81,13 +144,14 @@ class ReferenceGenerator:
         r.x, r.v, r.a, r.j = x, 0.0, 0.0, 0.0
         self.mode, self.traj, self.target, self.finished = Mode.HOLD, None, math.nan, True
         self.base = x
-        self.limits(self.x_min, self.x_max, self.D_brake, self.J_brake)
+        self.limits(self.x_min, self.x_max, self.D_brake, self.J_brake, self.margin)
 
     def start(self, t: float, traj: Trajectory, mode: Mode, target: float = math.nan) -> None:
         self.base, self.t0, self.traj, self.mode, self.target = self.ref.x, t, traj, mode, target
         self.duration = end_time(traj)
+        self.braked = mode is Mode.TRAJECTORY and horizon(traj) is None
         self.finished = False
-        self.limits(self.x_min, self.x_max, self.D_brake, self.J_brake)
+        self.limits(self.x_min, self.x_max, self.D_brake, self.J_brake, self.margin)
 
     def stop(self, D: float, J: float, then_hold: bool = False) -> None:
         self.mode, self.traj, self.D, self.J, self.finished = Mode.STOP, None, D, J, False
@@ -103,8 +167,9 @@ class ReferenceGenerator:
             r.x += self.base
             if s >= self.duration:
                 self.finished = True
-            elif mode is Mode.TRAJECTORY:
-                brake = self._near_limit(r.x, r.v, r.a, dt)
+            elif self.braked:
+                brake = self._near_limit(r.x, r.v, r.a, dt) or (
+                    self.xm == self.xm and self._near_limit(self.xm, self.vm, 0.0, dt))
                 if brake:
                     self.stop(self.D_brake, self.J_brake, then_hold=True)
         elif mode is Mode.STOP and not self.finished:
@@ -119,7 +184,7 @@ class ReferenceGenerator:
         return r
 
     def _near_limit(self, x: float, v: float, a: float, dt: float) -> bool:
-        """Would a stop begun now (braking at D, J) end past the end position ahead?"""
+        """Would a stop begun now (braking at D, J) end past the margin inside the end position ahead?"""
         if v == 0.0:
             return False
         J = self.J_brake
@@ -128,7 +193,7 @@ class ReferenceGenerator:
         a_on = a * s
         v_eff = abs(v) + (a_on * a_on / (2.0 * J) if a_on > 0 else 0.0)
         reach = x + s * (stop_distance(v_eff, self.D_brake, J) + abs(v) * dt)
-        return reach > self.hi if s > 0 else reach < self.lo
+        return reach > self.hi - self.margin if s > 0 else reach < self.lo + self.margin
 
     def _stop_step(self, dt: float) -> None:
         """One period of a jerk-limited stop: a follows -sign(v) min(D, sqrt(2 J |v|)), the
