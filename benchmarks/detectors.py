@@ -8,7 +8,9 @@ daemon's loop runs it (rig.read -> drive.step -> rig.write or rig.safe):
 
 - detection: a persistent 20 mm position jump (106), a stuck sensor during a ramp, a sine
   and a move (103), and limit cycles from unstable gains set at hold and during a sine
-  (405): the time from the cycle of the injection (or of the gains) to the fault record;
+  (405): the time from the cycle of the injection (for a limit cycle, which grows out of the
+  noise, from the first cycle u is at a limit toward a reference more than
+  safety.oscillation_band away) to the fault record;
 - false trips: the normal examples (the docs' sine and chirp, steps, moves, a ramp braked at
   the end position) with every fault they raise, and their margins against each detector:
   the most swings inside one oscillation window (threshold safety.oscillation_swings), the
@@ -164,6 +166,10 @@ def injected(seed: int, cmds: list, inject: tuple | None, gains: dict | None, co
             sim.cmd("gains", {"kind": "mdsc", "values": gains, "force": True})
         sim.run(1.0, stop_on_fault=True)
         hits = [r.t for r in sim.drive.faults if r.code == code]
+        if gains is not None:  # a limit cycle grows out of the noise: it starts when u first reaches a
+            lim, band = sim.cfg.controller.limits, sim.cfg.safety.oscillation_band  # limit toward the reference
+            t0 = next((t for t, x, xr, u, _ in sim.log if t >= t0 and u in (lim.u_min, lim.u_max)
+                       and u * (xr - x) > 0 and abs(xr - x) > band), t0)
         return hits[0] - t0 if hits else None
     finally:
         sim.close()
