@@ -31,7 +31,7 @@ GROUP = "nogroup"  # the socket's group; nobody (65534) is in it only when we sa
 GID = 65534
 
 
-def write_config(path: Path, sock: Path, records: Path, **daemon: object) -> None:
+def write_config(path: Path, sock: Path, records: Path, sections: dict | None = None, **daemon: object) -> None:
     data = parse_yaml(DEFAULT_CONFIG.read_text())
     data["realtime"] = {"enabled": False}
     data["daemon"] = {"socket": str(sock), "group": GROUP, "max_line": 4096, "max_clients": 16,
@@ -39,6 +39,7 @@ def write_config(path: Path, sock: Path, records: Path, **daemon: object) -> Non
     data["telemetry"] = {"directory": str(records), "flush_interval": 0.1, "fsync": False}
     # a shared test machine misses deadlines now and then; the overrun fault is tested elsewhere
     data["safety"] = {"overrun_max": 1_000_000}
+    data.update(sections or {})
     path.write_text(yaml.safe_dump(data))
 
 
@@ -46,11 +47,11 @@ class Daemon:
     """`pneuservo run` in a subprocess, with its own config file and a socket it can share
     with a second uid (the directory is traversable, the socket file is 0660)."""
 
-    def __init__(self, **daemon: object) -> None:
+    def __init__(self, sections: dict | None = None, **daemon: object) -> None:
         self.dir = Path(tempfile.mkdtemp(prefix="pneuservo-test-", dir="/tmp"))
         os.chmod(self.dir, 0o711)
         self.sock, self.config, self.records = self.dir / "d.sock", self.dir / "d.yaml", self.dir / "rec"
-        write_config(self.config, self.sock, self.records, **daemon)
+        write_config(self.config, self.sock, self.records, sections, **daemon)
         self.proc = subprocess.Popen([*PNEUSERVO, "run", "--config", str(self.config), "--duration", "120"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.logs = ""

@@ -112,6 +112,7 @@ class Loop:
         self.code_write = int(FaultCode.NOT_FINITE)
         self.watchdog = notify.watchdog_interval()
         self.last_state: DriveState | None = None
+        self.faults_sent = 0  # drive.fault_count when the service was last sent the new faults
         self.out = None  # the drive's (reused) DriveOutput, for the stop path
         self.figures = RunFigures(timer.period * 1e-9)  # tracking error and valve switchings, for the summary
 
@@ -183,17 +184,19 @@ class Loop:
                     self.ipc.event("service_lost")
                     break
                 self.ipc.status(status.snapshot(drive, rig))
+                if drive.fault_count != self.faults_sent:
+                    self._send_faults()
                 if flags.reload:
                     flags.reload = False
                     self.ipc.request_reload()  # the service parses and validates, then sends 'reload'
             if n % notify_every == 0 or out.state is not self.last_state:
                 self._notify_state(out)
             if wd_every and n % wd_every == 0:
-                healthy = out.state is not DriveState.FAULT and \
-                    timer.overruns - wd_overruns <= WATCHDOG_OVERRUN_RATE * wd_every
-                wd_overruns = timer.overruns
-                if healthy:
+                # The loop's health, not the drive's: a latched FAULT is the safe state, and a
+                # restart would clear it. Cycles that run (this line runs in one) on time.
+                if timer.overruns - wd_overruns <= WATCHDOG_OVERRUN_RATE * wd_every:
                     notify.sd_notify("WATCHDOG=1")
+                wd_overruns = timer.overruns
             if gc_on and n % gc_every == 0:
                 gc_due = True
             if gc_due and timer.remaining() > gc_budget:  # the first cycle with the time to spare
@@ -237,6 +240,14 @@ class Loop:
         except Exception as exc:  # noqa: BLE001 - a broken command must not end the loop
             reply(req_id, False, None, f"{cmd.name}: internal error: {type(exc).__name__}: {exc}")
             self.ipc.event("command_error", command=cmd.name, error=f"{type(exc).__name__}: {exc}")
+
+    def _send_faults(self) -> None:
+        """The faults recorded since the last call, as events: the service logs them and keeps
+        the persisted history (pneuservo.daemon.faultlog). Called at 10 Hz, never per cycle."""
+        count, history = self.drive.fault_count, self.drive.faults
+        for rec in history[max(0, len(history) - (count - self.faults_sent)):]:
+            self.ipc.event("fault", record=rec.as_dict())
+        self.faults_sent = count
 
     def _on_ready(self, t: float) -> None:
         self.ready = True
@@ -397,6 +408,7 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
                      **loop.rig.stats, "refused": loop.rig.refusals()},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
              "loop": loop.stats.summary(), "tracking": loop.figures.as_dict(t)}
+    loop._send_faults()  # those of the last 100 ms, before the service hears we stopped
     loop.ipc.event("stopped", **final)
     return final
 

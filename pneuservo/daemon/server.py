@@ -50,6 +50,8 @@ class DaemonConfig:
     line_timeout: float = spec(5.0, gt=0, le=600.0, unit="s",
                                doc="a request line must be complete this long after its first byte")
     reply_timeout: float = spec(2.0, gt=0, le=600.0, unit="s", doc="wait for the loop's answer")
+    state_directory: str = spec("", doc="what survives a restart (the fault history, faults.json); empty: "
+                                        "$STATE_DIRECTORY, else $XDG_STATE_HOME/pneuservo, else ~/.local/state/pneuservo")
     token_file: str = spec("", doc="the browser view's command token, new at each start, mode 0640 "
                                    "(pneuservo.view.token); empty: beside the socket, NAME.token")
 

@@ -37,6 +37,8 @@ from typing import Any
 
 from pneuservo.config.schema import Config
 from pneuservo.daemon.commands import Command, RequestError, format_reply, parse_request
+from pneuservo.daemon.faultlog import FILE as FAULTS_FILE
+from pneuservo.daemon.faultlog import FaultLog, state_directory
 from pneuservo.daemon import status
 from pneuservo.daemon.ipc import LoopEnd, ServiceEnd, ServiceError
 from pneuservo.daemon.server import STOP_COMMANDS, Client, SocketServer, bind_socket
@@ -78,6 +80,7 @@ class Service(SocketServer):
         self.term_at = 0.0
         self.record_at_start = record
         self.token_file: Path | None = None  # pneuservo.view.token: the browser's command token
+        self.faultlog = FaultLog(state_directory(self.dcfg) / FAULTS_FILE)
         self.token = ""
         self.stats_at = time.monotonic() + STATS_PERIOD
 
@@ -161,6 +164,8 @@ class Service(SocketServer):
         elif ok and p.cmd.name == "gains":  # the next partial gains merge over these
             controller = dataclasses.replace(self.cfg.controller, **{p.cmd.args["kind"]: p.cmd.args["gains"]})
             self.cfg = dataclasses.replace(self.cfg, controller=controller)
+        elif ok and p.cmd.name == "faults" and isinstance(result, dict):
+            result = {**result, "earlier": self.faultlog.earlier()}  # from the runs before a restart
         if not late:
             self.answer(p.client, p.client_id, ok, result, error)
         self.send_queued()
@@ -191,6 +196,7 @@ class Service(SocketServer):
         extra = {"age": time.monotonic() - self.end.status_time,
                  "service": {"clients": len(self.clients), "pending": len(self.pending), "queued": len(self.queue),
                              "connections": {"reserved_open": self.reserved_open(), **self.counters},
+                             "fault_history": self.faultlog.summary(),
                              "recording": str(self.writer.path) if self.writer is not None else None,
                  "telemetry": self.end.ring_name, "token_file": str(self.token_file or "")}}
         client.send(format_reply(req_id, True, {**st, **extra}))
@@ -268,10 +274,19 @@ class Service(SocketServer):
         for m in msgs:
             if m[0] == "reply":
                 self.on_reply(*m[1:])
+            elif m[0] == "event" and m[1] == "fault":
+                self.on_fault(m[3], m[2])
             elif m[0] == "event":
                 self.log_event(m[1], m[3])
             elif m[0] == "reload":
                 self.reload(None)
+
+    def on_fault(self, fields: dict, wall: float) -> None:
+        """A new fault from the loop: logged with everything it has (error level; a
+        warning-level fault at warning) and added to the persisted history."""
+        rec = self.faultlog.add(fields.get("record") or {}, wall)
+        kv = {k: rec[k] for k in ("code", "name", "message", "value", "t")}
+        (self.log.warning if rec.get("level") == "warning" else self.log.error)("fault", fault_level=rec["level"], **kv)
 
     def log_event(self, name: str, fields: dict) -> None:
         reserved = {"event", "level", "logger", "timestamp"}
@@ -330,6 +345,7 @@ class Service(SocketServer):
                 self.reload_flag = False
                 self.reload(None)
             self.expire(time.monotonic())
+            self.save_faults(time.monotonic())
             if time.monotonic() >= self.stats_at:
                 self.stats_at += STATS_PERIOD
                 self.log_stats()
@@ -338,8 +354,14 @@ class Service(SocketServer):
             if self.end.closed or (self.term_at and time.monotonic() > self.term_at):
                 return self.finish()
 
+    def save_faults(self, now: float, force: bool = False) -> None:
+        was, why = self.faultlog.error, self.faultlog.flush(now, force)
+        if why and why != was:  # once per cause, not once a second
+            self.log.error("fault_history_failed", error=why)
+
     def finish(self) -> int:
         self.on_loop(self.end.receive())
+        self.save_faults(time.monotonic(), force=True)
         while self.queue:
             q = self.queue.popleft()
             self.answer(q.client, q.client_id, False, error=f"{q.cmd.name}: the loop stopped")
@@ -402,6 +424,9 @@ def main(end: ServiceEnd, cfg: Config, config_path: str | None = None, overrides
         end.flush()
         end.close()
         return 1
+    why = service.faultlog.load()
+    if why:
+        log.warning("fault_history_unreadable", error=why)
     end.hello(True, str(service.path))
     log.info("listening", socket=str(service.path), mode=f"{cfg.daemon.mode:#o}", pid=os.getpid())
     try:
