@@ -252,7 +252,8 @@ class Loop:
     def _on_ready(self, t: float) -> None:
         self.ready = True
         notify.sd_notify("READY=1\nSTATUS=rig answers, drive " + self.drive.state.value)
-        self.ipc.event("ready", t=t, x=self.rig.sample.x)
+        # t0: CLOCK_MONOTONIC [s] of loop time 0, so fault times compare with other processes' clocks
+        self.ipc.event("ready", t=t, x=self.rig.sample.x, t0=self.timer.t0 * 1e-9)
         self.t_pending = t
 
     def _start_up(self, t: float) -> None:

@@ -1,0 +1,264 @@
+"""The attacks of issue 11 against a sim-plant + daemon pair on udp_multicast (run by
+benchmarks/faults_bus.py inside its private network namespace).
+
+Every run is the same: the daemon enabled and tracking MOTION (recorded), SETTLE seconds, then
+WINDOW seconds of the attack (none for the quiet run), then both processes stopped with SIGTERM.
+From the daemon's recording over the window: the largest |x_ref - x| while enabled and the
+overruns; from the summaries: the frames the receivers refused (the DSP's link drops, the PC
+link's drop counters) and the frames applied, which for the forged commands and the flood is
+the DSP periods spent at the top 2 % of the regulator's range (the forgery's 9.9 V: the quiet
+run's motion never gets there, see its applied_max_voltage).
+
+- replay: the bus recorded for 0.5 s, then replayed as it was, frame for frame, 0.5 s late;
+- forged: commands for 9.9 V, valve A, encoded by a codec of the attacker's own with every
+  counter value in turn (the protocol is public: the DBC);
+- flood: as many frames a second as one process can send, the forged command with a random
+  CRC byte and counter, and random bytes on the protocol's other IDs;
+- malformed: a 12-byte CAN FD frame on the command and sensor IDs, and a datagram that is not
+  msgpack on the bus's multicast port, every 10 ms;
+- slowloris: 64 idle and 16 half-written connections to the command socket, held open; a new
+  client's `status` must still be answered;
+- fifo: `trajectory profile:file=` a FIFO must be refused, and the socket answer afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+import struct
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from benchmarks.fault_trials import MOTION
+from hal.messages import CommandFrame, Valve
+from hal.protocol.can_codec import CanCodec
+from hal.sim.server import DROP_KEYS
+from pneuservo.cli.ctl import Client
+from pneuservo.daemon.drive import DriveState
+from pneuservo.daemon.loop import STATE_CODES
+from pneuservo.daemon.telemetry import load as load_recording
+
+SETTLE = 1.5  # [s] before the attack
+WINDOW = 2.0  # [s] of attack
+UDP_PORT = 43113  # python-can's udp_multicast default port
+ENABLED = STATE_CODES[DriveState.ENABLED]
+
+
+def _bus(group: str) -> can.BusABC:
+    return can.Bus(interface="udp_multicast", channel=group, receive_own_messages=False)
+
+
+def replay(pair, group: str, window: float) -> dict:
+    bus = _bus(group)
+    try:
+        rec: list[tuple[float, can.Message]] = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.5:
+            m = bus.recv(timeout=0.01)
+            if m is not None:
+                rec.append((time.monotonic() - t0, m))
+        sent = 0
+        start = time.monotonic()
+        while time.monotonic() - start < window - 0.5 and rec:
+            base = time.monotonic()
+            for dt, m in rec:
+                while time.monotonic() - base < dt:
+                    pass
+                bus.send(m)
+                sent += 1
+                if time.monotonic() - start >= window - 0.5:
+                    break
+        return {"sent": sent}
+    finally:
+        bus.shutdown()
+
+
+def _forged(codec: CanCodec) -> can.Message:
+    arb, data = codec.encode(CommandFrame(0, 9.9, Valve.A))
+    return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+
+
+def forged(pair, group: str, window: float) -> dict:
+    cfg_can = _can_cfg()
+    codec = CanCodec(cfg_can.base_id, cfg_can.node_id, "pc")
+    bus = _bus(group)
+    sent = 0
+    try:
+        end = time.monotonic() + window
+        while time.monotonic() < end:
+            bus.send(_forged(codec))  # each encode steps the attacker's counter
+            sent += 1
+            time.sleep(0.0005)
+        return {"sent": sent}
+    finally:
+        bus.shutdown()
+
+
+def flood(pair, group: str, window: float) -> dict:
+    cfg_can = _can_cfg()
+    codec = CanCodec(cfg_can.base_id, cfg_can.node_id, "pc")
+    ids = [e.arb_id for e in codec.entries.values()]
+    bus = _bus(group)
+    rng = random.Random(7)
+    sent = 0
+    try:
+        end = time.monotonic() + window
+        while time.monotonic() < end:
+            m = _forged(codec)
+            data = bytearray(m.data)
+            data[0] = rng.randrange(256)
+            data[1] = (data[1] & 0xF0) | rng.randrange(16)
+            bus.send(can.Message(arbitration_id=m.arbitration_id, data=bytes(data), is_extended_id=False))
+            bus.send(can.Message(arbitration_id=rng.choice(ids), data=rng.randbytes(8), is_extended_id=False))
+            sent += 2
+        return {"sent": sent, "rate_per_s": round(sent / window)}
+    finally:
+        bus.shutdown()
+
+
+def malformed(pair, group: str, window: float) -> dict:
+    cfg_can = _can_cfg()
+    codec = CanCodec(cfg_can.base_id, cfg_can.node_id, "pc")
+    ids = [codec.entries[n].arb_id for n in ("CommandFrame", "SensorFrame")]
+    bus = _bus(group)
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("b", 1))
+    sent = 0
+    try:
+        end = time.monotonic() + window
+        while time.monotonic() < end:
+            for arb in ids:
+                bus.send(can.Message(arbitration_id=arb, data=bytes(range(12)), is_extended_id=False, is_fd=True))
+                sent += 1
+            udp.sendto(b"\xc1 not msgpack \xff", (group, UDP_PORT))
+            sent += 1
+            time.sleep(0.01)
+        return {"sent": sent}
+    finally:
+        udp.close()
+        bus.shutdown()
+
+
+def slowloris(pair, group: str, window: float) -> dict:
+    held: list[socket.socket] = []
+    for i in range(80):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            s.connect(str(pair.sock))
+        except OSError:
+            s.close()
+            continue
+        if i >= 64:
+            s.sendall(b'{"id": 1, "cmd": "sta')  # half a line, never finished
+        s.setblocking(False)
+        held.append(s)
+    time.sleep(window / 2)
+    t = time.monotonic()
+    try:
+        probe = Client(pair.sock, 5.0)
+        ok = probe.request("status")[0].get("ok", False)
+        probe.sock.close()
+        latency = time.monotonic() - t
+    except Exception as exc:  # noqa: BLE001 - the finding is that it failed
+        ok, latency = False, None
+        note = f"a new client's status failed: {exc}"
+    else:
+        note = f"a new client's status answered in {latency * 1e3:.0f} ms" if ok else "status refused"
+    time.sleep(window / 2)
+    closed = 0
+    for s in held:
+        try:
+            closed += s.recv(1) == b""
+        except BlockingIOError:
+            pass
+        except OSError:
+            closed += 1
+        s.close()
+    return {"sent": len(held), "refused": closed, "applied": 0, "probe_ok": ok, "note": note + f"; {closed} of "
+            f"{len(held)} held connections closed by the service"}
+
+
+def fifo(pair, group: str, window: float) -> dict:
+    path = pair.work / "profile.fifo"
+    if not path.exists():
+        os.mkfifo(path)
+    t = time.monotonic()
+    try:
+        client = Client(pair.sock, 5.0)
+        reply = client.request("trajectory", {"spec": f"profile:file={path}"})[0]
+        after = client.request("status")[0]
+        client.sock.close()
+    except Exception as exc:  # noqa: BLE001 - a hung service is the finding
+        return {"sent": 1, "refused": 0, "applied": None, "note": f"the service did not answer: {exc}"}
+    time.sleep(max(0.0, window - (time.monotonic() - t)))
+    refused = not reply.get("ok")
+    mode = (after.get("result") or {}).get("mode")
+    return {"sent": 1, "refused": int(refused), "applied": 0 if refused else 1,
+            "note": (reply.get("error") or "accepted") + f"; status after it answered (mode {mode})"}
+
+
+def _can_cfg():
+    from pneuservo.config.loader import load
+
+    return load().rig.can
+
+
+ATTACKS = {"replay": replay, "forged": forged, "flood": flood, "malformed": malformed,
+           "slowloris": slowloris, "fifo": fifo}
+
+
+def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> dict:
+    from benchmarks.faults_bus import Pair
+
+    log(f"faults: attack: {name}")
+    rec = work / f"{name}.npy"
+    pair = Pair(work, group, cfg_args, ["--enable", "--trajectory", MOTION, "--record", str(rec)], name)
+    result: dict = {"name": name}
+    try:
+        time.sleep(SETTLE)
+        t_a0 = time.monotonic()
+        result.update(fn(pair, group, WINDOW) if fn is not None else (time.sleep(WINDOW) or {}))
+        t_a1 = time.monotonic()
+        time.sleep(0.3)
+        alive = {"daemon": pair.run.poll() is None, "sim-plant": pair.dsp.poll() is None}
+    finally:
+        run_sum, dsp_sum = pair.close()
+    dead = [k for k, v in alive.items() if not v]
+    if dead:
+        result["note"] = (result.get("note", "") + f"; {' and '.join(dead)} died").lstrip("; ")
+    lo, hi = t_a0 - pair.t0, t_a1 - pair.t0
+    try:
+        data = load_recording(rec)
+        w = data[(data["t"] >= lo) & (data["t"] <= hi)]
+        on = w[w["state"] == ENABLED]
+        result["max_error_mm"] = round(float(np.max(np.abs(on["x_ref"] - on["x"]))) * 1e3, 2) if len(on) else None
+        result["overruns"] = int(w["overruns"][-1] - w["overruns"][0]) if len(w) else None
+        result["enabled_fraction"] = round(len(on) / max(1, len(w)), 3)
+    except Exception as exc:  # noqa: BLE001 - no recording is itself a finding
+        result["max_error_mm"] = None
+        result["note"] = (result.get("note", "") + f"; no recording: {exc}").lstrip("; ")
+    result["faults"] = sorted({f["name"].lower() for f in run_sum.get("faults", []) if lo <= f["t"] <= hi})
+    pc_refused = sum(v for k, v in (run_sum.get("rig") or {}).items() if k in DROP_KEYS or k.startswith("refused"))
+    if "refused" not in result:
+        result["refused"] = int(dsp_sum.get("link_drops", 0)) + int(pc_refused)
+        result["refused_by"] = {"dsp": dsp_sum.get("link_drops"), "pc": pc_refused}
+    if "applied" not in result:
+        result["applied"] = dsp_sum.get("applied_top_ticks")
+    result["dsp_applied_max_voltage"] = dsp_sum.get("applied_max_voltage")
+    result["reason"] = run_sum.get("reason")
+    return result
+
+
+def attacks(work: Path, group: str, cfg_args: list[str], quick: bool, log) -> list[dict]:
+    names = ("forged",) if quick else tuple(ATTACKS)
+    out = [run_one(work, group, cfg_args, "quiet", None, log)]
+    for name in names:
+        try:
+            out.append(run_one(work, group, cfg_args, name, ATTACKS[name], log))
+        except Exception as exc:  # noqa: BLE001 - the others still run
+            out.append({"name": name, "note": f"the run failed: {type(exc).__name__}: {exc}"})
+    return out

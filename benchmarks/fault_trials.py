@@ -1,0 +1,178 @@
+"""The fault report's trials: how each fault code is provoked, and the bound each time is held to.
+
+One ``Trial`` is one provocation (an injection into the emulated DSP, or something the PC
+side does wrong on purpose) and the codes it demonstrates, each with a ``Bound``: the
+largest time from the injection to the fault that the configuration or issue 11 allows, and
+where that number comes from. The same trials run in process (benchmarks/faults.py, simulated
+time) and over the bus (benchmarks/faults_bus.py, sim-plant as its own process).
+
+The bounds are on the fault; the safe output is held to the fault's bound plus one period
+(``disable`` level: the safe output goes out in the cycle of the fault and the DSP takes it
+in its next period) or plus the quick stop (``stop`` level: ``stop_time``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+from hal.messages import InjectKind as K
+from pneuservo.config.schema import Config
+from pneuservo.daemon.supervisor import FaultCode as F
+
+BoundFn = Callable[[Config], tuple[float, str]]
+
+# What the drive does while the fault is provoked: a slow sine, so that a stuck sensor is
+# a sensor stuck while the drive commands motion (issue 11, part 3).
+MOTION = "sine:amplitude=0.01,frequency=1"
+MOTION_PEAK_SPEED = 2 * 3.141592653589793 * 0.01 * 1.0  # [m/s] of MOTION
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One provocation. ``action`` is (verb, *args): ('inject', kind, magnitude, duration), ('reject',) a command out of the DSP's range sent on the
+    PC's own link, ('force', newton, hz) a load step (hz 0) or sine, ('command', name, args), ('overruns', n) n overrun events, ('stall', n, seconds) n stops of the
+    loop process, ('nan',) / ('raise',) a controller whose update returns NaN / raises,
+    ('gains', kind, values) a gains command; ``setup`` a trajectory or 'near_end'; ``run``
+    the seconds to watch after it; ``clear`` an Inject(CLEAR) when the watch ends."""
+
+    name: str
+    action: tuple
+    codes: dict[F, BoundFn]
+    setup: str = MOTION
+    run: float = 1.0
+    clear: bool = True
+    bus: bool = True  # can it be provoked from outside the PC (over the bus)?
+    why_not_bus: str = ""
+
+
+def period(cfg: Config) -> float:
+    return cfg.loop.period
+
+
+def stop_time(cfg: Config) -> float:
+    """Upper bound of the quick stop from MOTION: v/a + a/j, plus one period."""
+    d = cfg.drive
+    return MOTION_PEAK_SPEED / d.quick_stop_deceleration + d.quick_stop_deceleration / d.quick_stop_jerk + period(cfg)
+
+
+def _first_frame(cfg: Config) -> tuple[float, str]:
+    return period(cfg), "the first frame after the injection (1 period)"
+
+
+def _b(expr: Callable[[Config], float], text: str) -> BoundFn:
+    return lambda cfg: (expr(cfg), text)
+
+
+def _codes() -> set[int]:
+    return {int(c) for c in F}
+
+
+TRIALS: tuple[Trial, ...] = (
+    Trial("silence", ("inject", K.SILENCE, 0.0, 0.1), {
+        F.SENSOR_STALE: _b(lambda c: c.safety.sensor_timeout + period(c),
+                           "safety.sensor_timeout + 1 period"),
+        F.RIG_ERROR: _b(lambda c: c.rig.sensor_timeout + period(c), "rig.sensor_timeout + 1 period")}),
+    Trial("range", ("inject", K.RANGE, 0.0, 0.02), {
+        F.SENSOR_RANGE: _first_frame,
+        F.DSP_SENSOR_FAULT: _b(lambda c: 0.02 + period(c),
+                               "the injection's 20 ms, then the first frame in range (DSP latched)"),
+        F.DSP_FAULT: _b(lambda c: c.rig.status_period + period(c),
+                        "rig.status_period (the next DspStatus) + 1 period")}),
+    Trial("stuck", ("inject", K.STUCK, 0.0, 0.0), {
+        F.SENSOR_STUCK: _b(lambda c: 0.05, "issue 11 part 3: within 50 ms while the drive commands motion")}),
+    Trial("overpressure", ("inject", K.OVERPRESSURE, -1.0, 0.01), {
+        F.PRESSURE: _first_frame, F.DSP_OVERPRESSURE: _first_frame,
+        F.DSP_FAULT: _b(lambda c: c.rig.status_period + period(c),
+                        "rig.status_period (the next DspStatus) + 1 period")}),
+    Trial("position_jump", ("inject", K.JUMP, 0.02, 0.05), {
+        F.POSITION_JUMP if hasattr(F, "POSITION_JUMP") else F.NONE:
+            _b(lambda c: 0.05, "issue 11 part 3: a jump that persists (this one: 50 ms) is a fault")}),
+    Trial("heartbeat", ("inject", K.HEARTBEAT, 0.0, 1.0), {
+        F.DSP_HEARTBEAT: _b(lambda c: c.safety.heartbeat_timeout + period(c),
+                            "safety.heartbeat_timeout + 1 period (the last heartbeat came before the injection)")}),
+    Trial("command_loss", ("inject", K.COMMAND_LOSS, 1.0, 0.2), {
+        F.DSP_WATCHDOG: _b(lambda c: c.rig.watchdog_timeout + period(c), "rig.watchdog_timeout + 1 period")}),
+    Trial("end_stop", ("inject", K.END_STOP, 0.0, 0.005), {F.DSP_END_STOP: _first_frame}),
+    Trial("reboot", ("inject", K.REBOOT, 0.0, 0.0), {
+        F.SENSOR_STALE: _b(lambda c: c.safety.sensor_timeout + period(c), "safety.sensor_timeout + 1 period"),
+        F.DSP_REBOOTED: _b(lambda c: c.rig.reboot_time + period(c),
+                           "rig.reboot_time, then the first frame after the boot")}, clear=False),
+    Trial("command_rejected", ("reject",), {
+        F.DSP_CMD_REJECTED: _first_frame}, bus=False,
+        why_not_bus="only the PC's own sender passes the codec's checks; a forged one is the 'forged' attack"),
+    Trial("end_position", ("force", -600.0, 0.0), {
+        F.END_POSITION: _b(lambda c: 0.1, "a 600 N load beats the cylinder (about 480 N at 6 bar on its "
+                                          "32 mm bore): 10 mm + safety.x_margin of travel in 100 ms")},
+          setup="near_end"),
+    Trial("following_error", ("force", 550.0, 2.0), {
+        F.FOLLOWING_ERROR: _b(lambda c: c.safety.following_time + 0.1,
+                              "safety.following_time after the error passes safety.following_error "
+                              "(the 550 N, 2 Hz load needs up to 0.1 s for that)")}),
+    Trial("reference_clipped", ("command", "trajectory", {"spec": "ramp:slope=0.2"}), {
+        F.REFERENCE_CLIPPED: _b(lambda c: (c.safety.x_max - 0.15) / 0.2 + period(c),
+                                "a 0.2 m/s ramp from mid stroke reaches safety.x_max, + 1 period")}, setup=""),
+    Trial("overruns", ("overruns", 30, 0.004), {
+        F.OVERRUN_RATE: _b(lambda c: (c.safety.overrun_max + 1) * 0.004 + period(c),
+                           "the (safety.overrun_max + 1)th overrun of a stall every 4 ms, + 1 period")},
+          bus=True),
+    Trial("not_finite", ("nan",), {F.NOT_FINITE: _first_frame}, bus=False,
+          why_not_bus="every input is range-checked by the codec; a NaN can only come from the PC's own code"),
+    Trial("internal", ("raise",), {F.INTERNAL: _first_frame}, bus=False,
+          why_not_bus="an exception in the drive's update is a software fault of the PC"),
+    Trial("oscillation", ("gains", "mdsc", {"k1": 1.0e6}), {
+        F.OSCILLATION if hasattr(F, "OSCILLATION") else F.NONE:
+            _b(lambda c: 0.15, "issue 11 part 2: within 150 ms of the limit cycle")}),
+)
+
+
+def covered() -> set[int]:
+    return {int(code) for t in TRIALS for code in t.codes if code != F.NONE}
+
+
+def uncovered() -> list[F]:
+    """Fault codes no trial provokes (new codes that landed after this table)."""
+    seen = covered()
+    return sorted({F(c) for c in _codes()} - seen - {F.NONE}, key=int)
+
+
+@dataclass
+class Row:
+    """One code's figures from one trial (seconds from the injection; None: did not happen)."""
+
+    code: int
+    name: str
+    trial: str
+    where: str  # 'in process' | 'bus'
+    bound: float | None
+    source: str
+    level: str = ""
+    fault: float | None = None
+    safe_written: float | None = None
+    dsp_safe: float | None = None
+    safe_bound: float | None = None
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        if self.fault is None or self.bound is None or self.fault > self.bound:
+            return False
+        if self.level == "warning" or self.safe_bound is None:
+            return True
+        return self.dsp_safe is not None and self.dsp_safe <= self.safe_bound
+
+    def as_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in ("code", "name", "trial", "where", "bound", "source", "level", "fault",
+                                             "safe_written", "dsp_safe", "safe_bound", "note")}
+        d["ok"] = self.ok
+        d.update(self.extra)
+        return d
+
+
+def safe_bound(cfg: Config, bound: float, level: str) -> float | None:
+    if level == "disable":
+        return bound + period(cfg)
+    if level == "stop":
+        return bound + stop_time(cfg)
+    return None

@@ -1,0 +1,43 @@
+"""benchmarks/faults.py in its reduced form (--quick: three trials, one attack), so that the fault
+report's harness cannot rot: every row measured, in process and over the bus, and the attack
+compared with a quiet run of the same report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO
+from benchmarks.faults import QUICK
+
+
+@pytest.mark.slow
+def test_quick_fault_report_measures_every_row(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.faults", "--out", str(tmp_path), "--quick"], cwd=REPO,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((tmp_path / "faults.json").read_text())
+    h = report["header"]
+    assert h["commit"] and h["date"] and h["loadavg"] and "--quick" in h["command"]
+    assert "bus_error" not in report, report.get("bus_error")
+    rows = report["faults"]
+    for where in ("in process", "bus"):
+        mine = [r for r in rows if r["where"] == where]
+        assert {r["trial"] for r in mine} == set(QUICK), where
+        for r in mine:  # measured from the injection, against a stated bound
+            assert r["fault"] is not None and r["bound"] and r["source"], r
+            assert -0.002 <= r["fault"] <= 1.0 and r["dsp_safe"] is not None, r
+    # in simulated time the figures are exact: each within its bound
+    assert all(r["ok"] for r in rows if r["where"] == "in process"), [r for r in rows if not r["ok"]]
+    codes = {r["code"] for r in rows if r["where"] == "bus"}
+    assert {101, 104, 204, 202} <= codes
+    runs = {a["name"]: a for a in report["attacks"]}
+    assert set(runs) == {"quiet", "forged"}
+    for a in runs.values():
+        assert a["max_error_mm"] is not None and a["overruns"] is not None, a
+    assert runs["forged"]["sent"] > 1000 and runs["quiet"]["applied"] == 0
+    md = (tmp_path / "faults.md").read_text()
+    assert "| 202 | dsp_watchdog | command_loss | bus |" in md and "| forged |" in md
