@@ -6,10 +6,12 @@ WINDOW seconds of the attack (none for the quiet run), then both processes stopp
 From the daemon's recording over the window: the largest |x_ref - x| while enabled and the
 overruns; from the summaries: the frames the receivers refused (the DSP's link drops, the PC
 link's drop counters) and the frames applied, which for the forged commands and the flood is
-the DSP periods spent at the top 2 % of the regulator's range (the forgery's 9.9 V: the quiet
-run's motion never gets there, see its applied_max_voltage).
+the DSP periods spent at exactly the forgery's voltage (sim-plant --watch-voltage; the PC's own
+commands are never exactly it). Replayed frames are byte copies of genuine ones, so no receiver
+can tell which of them it applied: their effect is the tracking error against the quiet run.
 
-- replay: the bus recorded for 0.5 s, then replayed as it was, frame for frame, 0.5 s late;
+- replay: the bus recorded for 0.5 s, then replayed as it was, frame for frame, over and over
+  (frames 0.5 to 2 s old);
 - forged: commands for 9.9 V, valve A, encoded by a codec of the attacker's own with every
   counter value in turn (the protocol is public: the DBC);
 - flood: as many frames a second as one process can send, the forged command with a random
@@ -75,6 +77,13 @@ def replay(pair, group: str, window: float) -> dict:
         return {"sent": sent}
     finally:
         bus.shutdown()
+
+
+def _forged_voltage() -> float:
+    """9.9 V as the DSP decodes it from the wire (what --watch-voltage must equal)."""
+    c = _can_cfg()
+    pc, dsp = CanCodec(c.base_id, c.node_id, "pc"), CanCodec(c.base_id, c.node_id, "dsp")
+    return dsp.decode(*pc.encode(CommandFrame(0, 9.9, Valve.A))).voltage
 
 
 def _forged(codec: CanCodec) -> can.Message:
@@ -216,7 +225,8 @@ def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> 
 
     log(f"faults: attack: {name}")
     rec = work / f"{name}.npy"
-    pair = Pair(work, group, cfg_args, ["--enable", "--trajectory", MOTION, "--record", str(rec)], name)
+    pair = Pair(work, group, cfg_args, ["--enable", "--trajectory", MOTION, "--record", str(rec)], name,
+                dsp_args=["--watch-voltage", repr(_forged_voltage())])
     result: dict = {"name": name}
     try:
         time.sleep(SETTLE)
@@ -246,8 +256,8 @@ def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> 
     if "refused" not in result:
         result["refused"] = int(dsp_sum.get("link_drops", 0)) + int(pc_refused)
         result["refused_by"] = {"dsp": dsp_sum.get("link_drops"), "pc": pc_refused}
-    if "applied" not in result:
-        result["applied"] = dsp_sum.get("applied_top_ticks")
+    if "applied" not in result and name in ("quiet", "forged", "flood"):
+        result["applied"] = dsp_sum.get("applied_watch_ticks")
     result["dsp_applied_max_voltage"] = dsp_sum.get("applied_max_voltage")
     result["reason"] = run_sum.get("reason")
     return result

@@ -43,6 +43,7 @@ class Trial:
     run: float = 1.0
     clear: bool = True
     bus: bool = True  # can it be provoked from outside the PC (over the bus)?
+    inproc: bool = True  # does it need no bus?
     why_not_bus: str = ""
 
 
@@ -68,6 +69,22 @@ def _codes() -> set[int]:
     return {int(c) for c in F}
 
 
+# Codes issue 11 adds, by number until they are in FaultCode: a trial for each runs already, and
+# its row says whether the code exists on the commit the report ran on.
+PENDING = {106: "position_jump", 405: "oscillation", 209: "bus_error", 210: "e2e_refused"}
+
+
+def code_name(code: int) -> str:
+    try:
+        return F(code).name.lower()
+    except ValueError:
+        return PENDING.get(code, f"code_{code}")
+
+
+def defined(code: int) -> bool:
+    return code in _codes()
+
+
 TRIALS: tuple[Trial, ...] = (
     Trial("silence", ("inject", K.SILENCE, 0.0, 0.1), {
         F.SENSOR_STALE: _b(lambda c: c.safety.sensor_timeout + period(c),
@@ -86,8 +103,7 @@ TRIALS: tuple[Trial, ...] = (
         F.DSP_FAULT: _b(lambda c: c.rig.status_period + period(c),
                         "rig.status_period (the next DspStatus) + 1 period")}),
     Trial("position_jump", ("inject", K.JUMP, 0.02, 0.05), {
-        F.POSITION_JUMP if hasattr(F, "POSITION_JUMP") else F.NONE:
-            _b(lambda c: 0.05, "issue 11 part 3: a jump that persists (this one: 50 ms) is a fault")}),
+        106: _b(lambda c: 0.05 + period(c), "issue 11 part 3: a jump that persists is a fault (this one lasts 50 ms) + 1 period")}),
     Trial("heartbeat", ("inject", K.HEARTBEAT, 0.0, 1.0), {
         F.DSP_HEARTBEAT: _b(lambda c: c.safety.heartbeat_timeout + period(c),
                             "safety.heartbeat_timeout + 1 period (the last heartbeat came before the injection)")}),
@@ -121,19 +137,23 @@ TRIALS: tuple[Trial, ...] = (
     Trial("internal", ("raise",), {F.INTERNAL: _first_frame}, bus=False,
           why_not_bus="an exception in the drive's update is a software fault of the PC"),
     Trial("oscillation", ("gains", "mdsc", {"k1": 1.0e6}), {
-        F.OSCILLATION if hasattr(F, "OSCILLATION") else F.NONE:
-            _b(lambda c: 0.15, "issue 11 part 2: within 150 ms of the limit cycle")}),
+        405: _b(lambda c: 0.15, "issue 11 part 2: within 150 ms of the limit cycle")}),
+    Trial("bus_error", ("attack", "malformed", 1.0), {
+        209: _b(lambda c: 1.0, "issue 11 part 4: a persistent bus failure is a fault (this one: 1 s of "
+                               "malformed frames)")}, inproc=False, setup=""),
+    Trial("e2e_refused", ("attack", "replay", 1.5), {
+        210: _b(lambda c: 1.5, "issue 11 part 4: persistent refusals are a fault (this one: 1 s of "
+                               "replayed frames)")}, inproc=False, setup=""),
 )
 
 
 def covered() -> set[int]:
-    return {int(code) for t in TRIALS for code in t.codes if code != F.NONE}
+    return {int(code) for t in TRIALS for code in t.codes}
 
 
 def uncovered() -> list[F]:
     """Fault codes no trial provokes (new codes that landed after this table)."""
-    seen = covered()
-    return sorted({F(c) for c in _codes()} - seen - {F.NONE}, key=int)
+    return sorted({F(c) for c in _codes()} - covered() - {F.NONE}, key=int)
 
 
 @dataclass
@@ -155,7 +175,13 @@ class Row:
     extra: dict = field(default_factory=dict)
 
     @property
+    def applies(self) -> bool:
+        return not self.note.startswith("in process only")
+
+    @property
     def ok(self) -> bool:
+        if not self.applies:
+            return True
         if self.fault is None or self.bound is None or self.fault > self.bound:
             return False
         if self.level == "warning" or self.safe_bound is None:
@@ -165,7 +191,7 @@ class Row:
     def as_dict(self) -> dict:
         d = {k: getattr(self, k) for k in ("code", "name", "trial", "where", "bound", "source", "level", "fault",
                                              "safe_written", "dsp_safe", "safe_bound", "note")}
-        d["ok"] = self.ok
+        d["ok"] = self.ok if self.applies else None
         d.update(self.extra)
         return d
 

@@ -28,7 +28,7 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-from benchmarks.fault_trials import TRIALS, Row, Trial, safe_bound, uncovered
+from benchmarks.fault_trials import TRIALS, Row, Trial, code_name, defined, safe_bound, uncovered
 from hal.drivers.inproc import open_inproc
 from hal.messages import CommandFrame, Inject, InjectKind, Valve
 from hal.rig import Rig, RigState
@@ -187,11 +187,9 @@ def rows_for(cfg: Config, trial: Trial, where: str, records, since, written, dsp
     """One row per code of the trial from the fault records after the injection."""
     rows = []
     for code, bound_fn in trial.codes.items():
-        if code == FaultCode.NONE:
-            continue
         bound, source = bound_fn(cfg)
         rec = next((r for r in records if int(r.code) == int(code)), None)
-        row = Row(int(code), FaultCode(code).name.lower(), trial.name, where, bound, source, note=note)
+        row = Row(int(code), code_name(code), trial.name, where, bound, source, note=note)
         if rec is not None:
             row.level = rec.level.value if hasattr(rec.level, "value") else str(rec.level)
             row.fault = round(since(rec), 6)
@@ -199,8 +197,12 @@ def rows_for(cfg: Config, trial: Trial, where: str, records, since, written, dsp
             if row.level != "warning":
                 row.safe_written = None if written is None else round(written, 6)
                 row.dsp_safe = None if dsp_safe is None else round(dsp_safe, 6)
-        elif not row.note:
-            row.note = "not raised"
+                if dsp_safe is None:
+                    row.note = "; ".join(x for x in (row.note, f"no safe output within the {trial.run:g} s watched") if x)
+        else:
+            seen = ", ".join(sorted({code_name(int(r.code)) for r in records})) or "none"
+            why = "not raised" if defined(code) else "the code is not defined on this commit"
+            row.note = "; ".join(x for x in (row.note, f"{why} (faults raised: {seen})") if x)
         rows.append(row)
     return rows
 
@@ -208,7 +210,7 @@ def rows_for(cfg: Config, trial: Trial, where: str, records, since, written, dsp
 def in_process(cfg: Config, names: tuple[str, ...] | None, log) -> list[Row]:
     rows: list[Row] = []
     for trial in TRIALS:
-        if names is not None and trial.name not in names:
+        if names is not None and trial.name not in names or not trial.inproc:
             continue
         log(f"faults: in process: {trial.name}")
         rows.extend(run_trial(cfg, trial))
@@ -221,6 +223,9 @@ def missing_rows() -> list[Row]:
 
 
 # -- the report -----------------------------------------------------------------------------
+
+OK = {True: "yes", False: "**no**", None: "n/a"}
+
 
 def _ms(v) -> str:
     return "-" if v is None else f"{v * 1e3:.1f}"
@@ -244,7 +249,7 @@ def render(report: dict) -> str:
         text = r["source"] + (f"; {r['note']}" if r["note"] else "")
         out.append(f"| {r['code']} | {r['name']} | {r['trial']} | {r['where']} | {r['level'] or '-'} | "
                    f"{_ms(r['fault'])} | {_ms(r['bound'])} | {_ms(r['safe_written'])} | {_ms(r['dsp_safe'])} | "
-                   f"{_ms(r['safe_bound'])} | {'yes' if r['ok'] else '**no**'} | {text} |")
+                   f"{_ms(r['safe_bound'])} | {OK[r['ok']]} | {text} |")
     attacks = report.get("attacks")
     if attacks:
         out += ["", "## Attacks (over the bus)", "",
@@ -261,8 +266,10 @@ def render(report: dict) -> str:
     bus = report.get("bus_error")
     if bus:
         out += ["", f"The bus part did not complete: {bus}"]
-    short = [r for r in report["faults"] if not r["ok"]]
-    out += ["", f"{len(report['faults']) - len(short)} of {len(report['faults'])} rows within their bounds."]
+    rows = [r for r in report["faults"] if r["ok"] is not None]
+    short = [f"{r['code']} {r['where']}" for r in rows if not r["ok"]]
+    out += ["", f"{len(rows) - len(short)} of {len(rows)} rows within their bounds"
+            + (f"; not: {', '.join(short)}." if short else ".")]
     return "\n".join(out) + "\n"
 
 

@@ -17,6 +17,7 @@ DSP receiving the first safe request and the DSP's outputs safe from sim-plant's
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -26,7 +27,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-from benchmarks.fault_trials import MOTION, TRIALS, Row, Trial
+from benchmarks.fault_trials import TRIALS, Row, Trial, code_name
 from benchmarks.faults import SAFE_STATES, rows_for
 from hal.drivers import open_link
 from hal.messages import Inject, InjectKind
@@ -63,14 +64,16 @@ def last_json(text: str) -> dict:
 class Pair:
     """sim-plant and the daemon on udp_multicast ``group`` in this namespace, ``run_args`` for `run`."""
 
-    def __init__(self, work: Path, group: str, cfg_args: list[str], run_args: list[str], tag: str) -> None:
+    def __init__(self, work: Path, group: str, cfg_args: list[str], run_args: list[str], tag: str,
+                 dsp_args: tuple[str, ...] | list[str] = ()) -> None:
         work.mkdir(parents=True, exist_ok=True)
-        self.work, self.tag = work, tag
+        self.work, self.tag, self.group = work, tag, group
         self.events = work / f"{tag}-dsp-events.jsonl"
         self.sock = work / f"{tag}.sock"
         self.run_log = work / f"{tag}-run.log"
         bus = ["-i", "udp_multicast", "-c", group]
-        self.dsp = subprocess.Popen(PNEUSERVO + ["sim-plant", *bus, *RT_PLANT, "--events", str(self.events), *cfg_args],
+        self.dsp = subprocess.Popen(PNEUSERVO + ["sim-plant", *bus, *RT_PLANT, "--events", str(self.events), *dsp_args,
+                                     *cfg_args],
                                     cwd=REPO, stdout=subprocess.PIPE, stderr=open(work / f"{tag}-dsp.log", "w"), text=True)
         self.run = subprocess.Popen(PNEUSERVO + ["run", *bus, "--socket", str(self.sock), *cfg_args, *run_args],
                                     cwd=REPO, stdout=subprocess.PIPE, stderr=open(self.run_log, "w"), text=True)
@@ -175,19 +178,30 @@ def bus_trial(pair: Pair, inj, cfg, trial: Trial) -> list[Row]:
             note = f"forced past: {first}" if reply.get("ok") else ""
         if not reply.get("ok"):
             note = f"refused: {reply.get('error')}"
+    elif verb == "attack":
+        from benchmarks.fault_attacks import ATTACKS
+        result = ATTACKS[args[0]](pair, pair.group, args[1])
+        note = f"{result.get('sent')} frames"
     elif verb == "overruns":
         n, gap = args
+        starts = []
         for _ in range(n):  # stop the loop process (SIGSTOP) for 3 ms, every gap
+            starts.append(time.monotonic())
             os.kill(pair.run.pid, signal.SIGSTOP)
             time.sleep(0.003)
             os.kill(pair.run.pid, signal.SIGCONT)
             time.sleep(max(0.0, gap - 0.003))
+        k = cfg.safety.overrun_max  # the (overrun_max + 1)th stall, as it really came
+        late = starts[k] + 0.003 - mark + cfg.loop.period
+        trial = dataclasses.replace(trial, codes={c: (lambda _c, v=late: (v, f"the (safety.overrun_max + 1)th "
+                                                  "stall of 3 ms as sent (the harness's sleeps stretch the 4 ms "
+                                                  "gaps), + 1 period")) for c in trial.codes})
     time.sleep(trial.run)
     if trial.clear:
         inj.send(Inject(InjectKind.CLEAR))
     if t_inj is None:
-        return [Row(int(c), FaultCode(c).name.lower(), trial.name, "bus", None, "", note="the DSP logged no injection")
-                for c in trial.codes if c != FaultCode.NONE]
+        return [Row(int(c), code_name(c), trial.name, "bus", None, "", note="the DSP logged no injection")
+                for c in trial.codes]
     faults = pair.req("faults")["result"]["faults"][n0:]
     records = [SimpleNamespace(code=f["code"], level=FaultLevel(f["level"]), t=pair.t0 + f["t"]) for f in faults]
     events = pair.dsp_events(t_inj)
@@ -207,15 +221,15 @@ def fault_trials(work: Path, group: str, cfg_args: list[str], names, log) -> lis
             if names is not None and trial.name not in names:
                 continue
             if not trial.bus:
-                rows += [Row(int(c), FaultCode(c).name.lower(), trial.name, "bus", None, "",
-                             note=f"in process only: {trial.why_not_bus}") for c in trial.codes if c != FaultCode.NONE]
+                rows += [Row(int(c), code_name(c), trial.name, "bus", None, "",
+                             note=f"in process only: {trial.why_not_bus}") for c in trial.codes]
                 continue
             log(f"faults: bus: {trial.name}")
             try:
                 rows += bus_trial(pair, inj, cfg, trial)
             except (CommandError, OSError, KeyError) as exc:
-                rows += [Row(int(c), FaultCode(c).name.lower(), trial.name, "bus", None, "",
-                             note=f"trial failed: {exc}") for c in trial.codes if c != FaultCode.NONE]
+                rows += [Row(int(c), code_name(c), trial.name, "bus", None, "",
+                             note=f"trial failed: {exc}") for c in trial.codes]
     finally:
         inj.close()
         pair.close()

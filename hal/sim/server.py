@@ -110,9 +110,9 @@ class Server:
         self.pacer: Pacer | None = None
         self.applied_max_voltage = 0.0  # the highest voltage applied while ACTIVE
         self.applied_ticks = [0, 0]  # ticks ACTIVE with the valve at B, at A
-        # ticks ACTIVE at the top 2 % of the regulator's range: a forged 9.9 V shows here
-        self.applied_top_ticks = 0
-        self._top = dsp.regulator.cfg.v_min + 0.98 * (dsp.regulator.cfg.v_max - dsp.regulator.cfg.v_min)
+        # ticks ACTIVE at exactly ``watch_voltage`` [V]: the bench's forged commands carry it
+        self.watch_voltage = math.nan
+        self.applied_watch_ticks = 0
         self.t_last_cmd = math.nan
         self.watchdog_at = math.nan  # seconds from start at which the watchdog last tripped
 
@@ -138,8 +138,8 @@ class Server:
             if dsp.state == DspState.ACTIVE:  # what the outputs did: garbage must never show here
                 if dsp.voltage > self.applied_max_voltage:
                     self.applied_max_voltage = dsp.voltage
-                if dsp.voltage >= self._top:
-                    self.applied_top_ticks += 1
+                if dsp.voltage == self.watch_voltage:
+                    self.applied_watch_ticks += 1
                 self.applied_ticks[dsp.valve] += 1
             if dsp.watchdog_trips != trips:
                 trips = dsp.watchdog_trips
@@ -164,16 +164,17 @@ class Server:
             "voltage": dsp.voltage, "valve": Valve(dsp.valve).name, "safe_valve": dsp.safe_valve.name,
             "rx_ok": dsp.rx_ok, "rx_bad": dsp.rx_bad, "link_drops": link_drops(self.link.stats),
             "watchdog_trips": dsp.watchdog_trips, "watchdog_at": self.watchdog_at,
-            "applied_max_voltage": self.applied_max_voltage, "applied_top_ticks": self.applied_top_ticks,
+            "applied_max_voltage": self.applied_max_voltage, "applied_watch_ticks": self.applied_watch_ticks,
             "applied_ticks": {"B": self.applied_ticks[0], "A": self.applied_ticks[1]},
             "x": dsp.plant.states[0], "refused": refusals(self.link.stats), "link": self.link.stats,
         }
 
 
 def serve(dsp: EmulatedDSP, link: Link, duration: float | None = None,
-          events: IO[str] | None = None) -> dict[str, Any]:
+          events: IO[str] | None = None, watch_voltage: float = math.nan) -> dict[str, Any]:
     """Run until SIGTERM/SIGINT or ``duration``; restores the previous signal handlers."""
     server = Server(dsp, link, events=events)
+    server.watch_voltage = watch_voltage
     old = {s: signal.signal(s, server.request_stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         return server.run(duration)

@@ -59,6 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", type=int, metavar="PRIO", help="run under SCHED_FIFO at this priority (1-99)")
     p.add_argument("--events", metavar="FILE",
                    help="write the DSP's injections, state changes and safe requests to FILE (JSON lines)")
+    p.add_argument("--watch-voltage", type=float, default=math.nan, metavar="V",
+                   help="count the periods the DSP applies exactly V (a bench attack's forged command)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -97,7 +99,7 @@ def main(args: argparse.Namespace) -> int:
         else:
             where = f"CAN {rig.can.interface}:{rig.can.channel}"
         print(f"sim-plant: serving on {where}, node {rig.can.node_id}", file=sys.stderr, flush=True)
-        summary = serve(dsp, link, args.duration, events)
+        summary = serve(dsp, link, args.duration, events, args.watch_voltage)
     finally:
         link.close()
         if events is not None:
