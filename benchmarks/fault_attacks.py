@@ -225,7 +225,8 @@ def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> 
 
     log(f"faults: attack: {name}")
     rec = work / f"{name}.npy"
-    pair = Pair(work, group, cfg_args, ["--enable", "--trajectory", MOTION, "--record", str(rec)], name,
+    pair = Pair(work, group, cfg_args, ["--enable", "--trajectory", MOTION, "--set", f"telemetry.directory={work}",
+                                        "--record", rec.name], name,
                 dsp_args=["--watch-voltage", repr(_forged_voltage())])
     result: dict = {"name": name}
     try:
