@@ -101,10 +101,10 @@ class InjectKind(enum.IntEnum):
     CLEAR = 0
     LOSS = 1  # magnitude: fraction of sensor frames dropped
     DELAY = 2  # magnitude: extra latency [s]
-    STUCK = 3  # position reading frozen
+    STUCK = 3  # position reading frozen (magnitude 1: the two pressure readings instead)
     NOISE = 4  # magnitude: extra position noise [m RMS]
     SILENCE = 5  # the DSP sends nothing
-    RANGE = 6  # readings out of range
+    RANGE = 6  # readings out of range (magnitude 1: the two pressure readings only)
     REBOOT = 7
     IMPULSE = 8  # force [N] for duration [s]
     STEP = 9  # force [N] from now on (or for duration)

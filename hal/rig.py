@@ -81,7 +81,8 @@ class Sample:
     lost: int = 0  # frames lost (sequence gaps) since the previous read
     frames: int = 0  # sensor frames received by this read (the newest is the sample)
     fresh: bool = False  # a new frame arrived in this read
-    valid: bool = False  # x, p1, p2 inside their configured ranges
+    valid: bool = False  # x inside its configured range
+    pressure_valid: bool = False  # p1 and p2 inside theirs (else the drive estimates from x only)
 
 
 class Rig(Closeable):
@@ -274,7 +275,8 @@ class Rig(Closeable):
         p1 = self.pressure.convert(frame.p1)
         p2 = self.pressure.convert(frame.p2)
         s.x, s.p1, s.p2 = x, p1, p2
-        s.valid = self.position.in_range(x) and self.pressure.in_range(p1) and self.pressure.in_range(p2)
+        s.valid = self.position.in_range(x)
+        s.pressure_valid = self.pressure.in_range(p1) and self.pressure.in_range(p2)
         status = Status(frame.status)
         if not s.valid:
             status |= Status.SENSOR_FAULT

@@ -6,6 +6,7 @@ after the kill (measured on CLOCK_MONOTONIC by the DSP's event log, from the mom
 from __future__ import annotations
 
 import json
+import sys
 import signal
 import subprocess
 import time
@@ -69,3 +70,52 @@ def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
     # The last command left at most a period before the kill, so the watchdog trips one time-out
     # after it; the margin is the DSP's own scheduling (SCHED_FIFO) on a loaded machine.
     assert len(safe) == 1 and RIG.watchdog_timeout - 0.005 <= safe[0] <= RIG.watchdog_timeout + 0.025, safe
+
+
+INJECT = """
+import sys
+from hal.drivers import open_link
+from hal.messages import Inject, InjectKind
+from pneuservo.cli.busargs import apply_bus_arguments
+from pneuservo.config.loader import load
+import argparse
+cfg = load(None, [])
+cfg = apply_bus_arguments(cfg, argparse.Namespace(interface="udp_multicast", channel=sys.argv[1], bitrate=None,
+                                                  serial=None))
+link = open_link(cfg.rig, role="pc")
+link.send(Inject(InjectKind[sys.argv[2]], float(sys.argv[3])))
+link.close()
+"""
+
+
+@pytest.mark.slow
+def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails(netns, rundir):
+    """The daemon on the emulated DSP over the bus: the pressure readings freeze mid-motion (an
+    injection sent to the DSP like the bench does), the drive raises the warning 105, falls back
+    to the position-only Kalman filter and still completes the next moves."""
+    dsp = start(netns, rundir, "sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70")
+    run = start(netns, rundir, "run", "-i", "udp_multicast", "-c", netns.group, "--socket",
+                str(rundir / "s.sock"), "--enable", "--set", "safety.overrun_max=1000",
+                "--set", "safety.sensor_timeout=0.25", "--set", "rig.sensor_timeout=0.25")
+    try:
+        st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
+        x0 = st["x"]
+        assert ctl(rundir, "trajectory", "sine:amplitude=0.03,frequency=1")["ok"]
+        time.sleep(0.3)  # in motion
+        inj = netns.popen([sys.executable, "-c", INJECT, netns.group, "STUCK", "1"], cwd=REPO,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert finish(inj)[0] == 0
+        st = wait_for(rundir, run, lambda s: "pressure_fallback" in s.get("active_faults", []), timeout=10)
+        assert st["state"] == "enabled"
+        for target in (x0 - 0.04, x0 + 0.04):
+            assert ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--wait", "--wait-timeout", "20")["ok"]
+            st = wait_for(rundir, run, lambda s: s.get("motion_done"))
+            assert st["x"] == pytest.approx(target, abs=0.002) and st["state"] == "enabled"
+        faults = ctl(rundir, "faults")["result"]["faults"]
+        assert [f["code"] for f in faults] == [105] and faults[0]["level"] == "warning"
+    finally:
+        run.send_signal(signal.SIGTERM)
+        rc, out, err = finish(run, timeout=60)
+        dsp.send_signal(signal.SIGTERM)
+        finish(dsp)
+    assert rc == 0, err[-3000:]

@@ -16,7 +16,7 @@ import pytest
 
 from hal.drivers import open_link
 from hal.drivers.inproc import InprocLink, open_inproc
-from hal.sim.dsp import EmulatedDSP
+from hal.sim.dsp import PRESSURES, EmulatedDSP
 from hal.messages import DspState, Heartbeat, Inject, InjectKind
 from hal.rig import Rig, RigState
 from pneuservo.config.loader import load
@@ -559,3 +559,37 @@ def test_lost_commands_trip_the_dsp_watchdog_from_the_injection(bench):
     # the last command was heard in the period before: the watchdog trips wd after it, in the
     # period whose frame carries it
     assert b.since(F.DSP_WATCHDOG) == pytest.approx(wd) and b.safe_after()[1] == pytest.approx(wd)
+
+
+# -- position-only fallback (issue 10, part 6) -----------------------------------------------
+
+@pytest.mark.parametrize("kind,why", [(InjectKind.RANGE, 1.0), (InjectKind.STUCK, 2.0)])  # magnitude 1: pressures
+def test_a_failed_pressure_sensor_falls_back_to_position_only_and_keeps_control(bench, kind, why):
+    b = bench().enabled()
+    b.cmd("move", position=0.2)
+    b.run(200)  # moving
+    b.inject(kind, PRESSURES)
+    b.run(2500)
+    d = b.drive
+    assert d.state is S.ENABLED and d.estimator.fallen == why
+    rec = [r for r in d.faults if r.code is F.PRESSURE_FALLBACK]
+    assert len(rec) == 1 and rec[0].level is FaultLevel.WARNING and rec[0].value == why
+    assert "position only" in rec[0].message and "pressure_fallback" in d.status()["active_faults"]
+    assert abs(b.rig.sample.x - 0.2) <= 0.001 and d.out.motion_done  # the move still completed
+    assert [r.code for r in d.faults] == [F.PRESSURE_FALLBACK]  # and nothing else went wrong
+    b.cmd("move", position=0.1)
+    b.run(2000)
+    assert abs(b.rig.sample.x - 0.1) <= 0.001 and d.state is S.ENABLED
+
+
+def test_pressures_back_after_a_fallback_are_used_again_at_the_next_enable(bench):
+    b = bench().enabled()
+    b.inject(InjectKind.RANGE, PRESSURES, duration=0.05)
+    b.run(100)
+    assert b.drive.estimator.fallen and F.PRESSURE_FALLBACK in b.drive.supervisor.active
+    b.run(100)
+    assert b.drive.estimator.fallen  # latched while enabled: no flapping between estimators
+    b.cmd("disable")
+    b.cmd("enable")
+    b.run(100)
+    assert not b.drive.estimator.fallen and F.PRESSURE_FALLBACK not in b.drive.supervisor.active

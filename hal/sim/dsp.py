@@ -53,6 +53,8 @@ MAX_DELAY = 1.0  # [s] longest injectable sensor delay
 EVENTS = 256  # events kept when nobody drains them
 
 
+PRESSURES = 1.0  # the magnitude of a STUCK or RANGE injection that hits the pressure sensors only
+
 class FaultCode(enum.IntEnum):
     """Fault.code and DspStatus.fault_code."""
 
@@ -125,6 +127,7 @@ class EmulatedDSP:
         self.frequency = 0.0
         self.sine_t0 = 0
         self.stuck_x = 0.0
+        self.stuck_p = (0.0, 0.0)
         self.delayed: deque[tuple[int, Message]] = deque()
         self.rebooting_until = 0
 
@@ -245,12 +248,13 @@ class EmulatedDSP:
             self.frequency = float(inj.frequency)
             self.sine_t0 = self.ticks
         elif kind == InjectKind.STUCK:
-            self.stuck_x = self._last_x
+            self.stuck_x, self.stuck_p = self._last_x, self._last_p
 
     # -- one period --------------------------------------------------------------------
 
     _release: list | None = None
     _last_x = 0.0
+    _last_p = (0.0, 0.0)
 
     def _active(self, kind: InjectKind) -> bool:
         end = self.until[kind]
@@ -328,11 +332,14 @@ class EmulatedDSP:
     def _sample(self, out: list[Message]) -> None:
         m = self.plant.measure()
         x, p1, p2 = m.x, m.p1, m.p2
-        self._last_x = x
+        self._last_x, self._last_p = x, (p1, p2)
         until = self.until
         injected = False
         if until[InjectKind.STUCK] and self._active(InjectKind.STUCK):
-            x = self.stuck_x
+            if self.magnitude[InjectKind.STUCK] == PRESSURES:
+                p1, p2 = self.stuck_p
+            else:
+                x = self.stuck_x
             injected = True
         if until[InjectKind.NOISE] and self._active(InjectKind.NOISE):
             x += self.rng.gauss(0.0, self.magnitude[InjectKind.NOISE])
@@ -340,7 +347,8 @@ class EmulatedDSP:
         if until[InjectKind.RANGE] and self._active(InjectKind.RANGE):
             # Past the configured limits (a broken sensor) but inside what the wire can carry,
             # so that the PC, not the codec, has to catch it.
-            x = self.position.cfg.x_max + 0.01
+            if self.magnitude[InjectKind.RANGE] != PRESSURES:
+                x = self.position.cfg.x_max + 0.01
             p1 = p2 = 0.5 * self.pressure.cfg.p_min
             injected = True
         if until[InjectKind.JUMP] and self._active(InjectKind.JUMP):
@@ -364,7 +372,7 @@ class EmulatedDSP:
                 self._faults.append(Fault(FaultCode.OVERPRESSURE, p))
         elif self.state != DspState.FAULT:
             self.flags &= ~Status.OVERPRESSURE
-        if not (self.position.in_range(x) and self.pressure.in_range(p1) and self.pressure.in_range(p2)):
+        if not self.position.in_range(x):  # pressures: the PC falls back to position only
             self.flags |= Status.SENSOR_FAULT
             if self.state == DspState.ACTIVE:
                 self.state = DspState.FAULT

@@ -104,12 +104,15 @@ class Drive:
     def __init__(self, cfg: "Config", dt: float, rig: Any = None) -> None:
         from pneuservo.control import REGISTRY, make_controller
         from pneuservo.daemon.commands import validate_gains  # here: commands imports the schema
-        from pneuservo.estimator import make_estimator
+        from pneuservo.estimator import KalmanEstimator, PressureEstimator, make_estimator
+        from pneuservo.fallback import PressureFallback
 
         self._validate_gains = validate_gains
 
         self.cfg, self.dt, self.rig = cfg, dt, rig
         self.estimator = make_estimator(cfg)
+        if isinstance(self.estimator, PressureEstimator):  # position-only beside it (pneuservo.fallback)
+            self.estimator = PressureFallback(self.estimator, KalmanEstimator.from_config(cfg))
         self.controllers = {k: make_controller(cfg, k, dt) for k in REGISTRY}
         self.kind = cfg.controller.kind
         self.controller = self.controllers[self.kind]
@@ -166,7 +169,17 @@ class Drive:
         good = good and sup.plausible(t, s.x)  # an implausible jump is not taken (FaultCode 106)
         if good:
             self.x = s.x
-        self.x1, self.x2, self.x3 = self.estimator.update(dt, s.x if good else math.nan, self.u, s.p1, s.p2)
+        est = self.estimator
+        pv = s.pressure_valid
+        self.x1, self.x2, self.x3 = est.update(dt, s.x if good else math.nan, self.u,
+                                               s.p1 if pv else math.nan, s.p2 if pv else math.nan)
+        fallen = getattr(est, "fallen", 0)
+        if fallen and FaultCode.PRESSURE_FALLBACK not in self.supervisor.active:
+            self.supervisor.active.add(FaultCode.PRESSURE_FALLBACK)
+            self.supervisor.record(t, FaultCode.PRESSURE_FALLBACK, f"pressure sensors {est.reason}: "
+                                   "estimating from the position only (Kalman)", float(fallen))
+        elif not fallen:
+            self.supervisor.active.discard(FaultCode.PRESSURE_FALLBACK)
         active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
         u_raw = 0.0
         if active:

@@ -35,6 +35,7 @@ class FaultCode(enum.IntEnum):
     SENSOR_RANGE = 102  # value: the position reading [m] (non-finite or outside the rig's range)
     SENSOR_STUCK = 103  # value: seconds the reading has not changed
     PRESSURE = 104  # value: the higher chamber pressure [Pa abs]
+    PRESSURE_FALLBACK = 105  # warning: pressure sensors missing or failed, position-only estimator; value: 1 not finite/out of range, 2 stuck
     POSITION_JUMP = 106  # value: the rejected reading's distance from the last one believed [m]
     DSP_HEARTBEAT = 201  # value: heartbeat age [s]
     DSP_WATCHDOG = 202
@@ -144,6 +145,7 @@ _FIXED_LEVELS = {
     FaultCode.OVERRUN_RATE: FaultLevel.STOP, FaultCode.RIG_ERROR: FaultLevel.DISABLE,
     FaultCode.INTERNAL: FaultLevel.DISABLE, FaultCode.BUS_ERROR: FaultLevel.DISABLE,
     FaultCode.E2E_REFUSED: FaultLevel.DISABLE,
+    FaultCode.PRESSURE_FALLBACK: FaultLevel.WARNING,
 }
 
 _OVERRUN_BUCKETS = 10
