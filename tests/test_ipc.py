@@ -24,7 +24,7 @@ def service_side(end: ipc.ServiceEnd, n: int) -> None:
     for i in range(1, n + 1):
         assert end.send_command(i, make_command("move", {"position": i * 1e-3}))
     replies: dict[int, tuple] = {}
-    events, statuses = [], 0
+    events = []
     deadline = time.monotonic() + 20
     while (len(replies) < n or not events) and time.monotonic() < deadline:
         for m in end.wait(0.5):
@@ -32,8 +32,6 @@ def service_side(end: ipc.ServiceEnd, n: int) -> None:
                 replies[m[1]] = m[2:]
             elif m[0] == "event":
                 events.append(m)
-            elif m[0] == "status":
-                statuses += 1
     ok = (sorted(replies) == list(range(1, n + 1))
           and all(r == (True, {"position": i * 1e-3}, "") for i, r in replies.items())
           and events[0][1] == "state" and events[0][3] == {"state": "enabled"}
@@ -99,10 +97,11 @@ def test_a_service_that_does_not_read_costs_the_loop_dropped_messages_not_time()
     sent = 0
     for _ in range(200):  # 10 MB: far beyond the pipe and the loop's holding buffer
         loop.reply(1, True, big)
-        loop.status(big)
         sent += 1
+    loop.status(big)
+    loop.status({"blob": "x" * 100_000})  # beyond the status slot: dropped, the last one stays
     c = loop.counters()
-    assert c["dropped_replies"] > 0 and c["dropped_status"] > 0
+    assert c["dropped_replies"] > 0 and c["dropped_status"] == 1
     # what was not dropped arrives whole and in order once the service reads
     got = []
     while True:

@@ -39,4 +39,19 @@ def test_the_snapshot_is_raw_values_and_the_block_names_every_field(drive_and_ri
     assert set(name for name, _ in status.RIG) | set(rig.stats) <= set(d["rig"])
     assert d["state"] == drive.state.value and d["rig"]["x"] == rig.sample.x
     assert d["loop"]["cycles"] == 1 and d["loop"]["wake_max"] == pytest.approx(5e-6)
-    assert repr(drive.status()) == repr({k: d[k] for k, _ in status.DRIVE})  # the same table (nan != nan: repr)
+    assert repr(sorted(drive.status().items())) == repr(sorted((k, d[k]) for k, _ in status.DRIVE))  # nan: repr
+
+
+def test_the_slot_hands_the_latest_snapshot_across_processes_and_refuses_what_does_not_fit():
+    slot = status.Slot.create(4096)
+    try:
+        reader = status.Slot.attach(slot.name)
+        assert reader.read() is None
+        for k in range(100):
+            assert slot.publish(((k, "enabled"), (0.1,), {"frames": k}), 5.0 + k)
+        assert reader.read() == (((99, "enabled"), (0.1,), {"frames": 99}), 104.0)
+        assert not slot.publish("x" * 5000, 1.0)
+        assert reader.read()[1] == 104.0  # the refused one changed nothing
+        reader.close()
+    finally:
+        slot.close()

@@ -1,16 +1,18 @@
 """Loop <-> service channels: commands down, replies, events and status up, telemetry in shm.
 
 Three anonymous pipes carry length-prefixed pickles: ``cmd`` (service -> loop), ``rep``
-(loop -> service: replies) and ``evt`` (loop -> service: events, status, reload requests).
+(loop -> service: replies) and ``evt`` (loop -> service: events, reload requests).
 Replies have their own pipe so that a flood of events can never crowd out an answer. The
 loop's ends are O_NONBLOCK: a message that does not fit waits in a small bounded buffer
 that the next call flushes, and when that buffer is full the message is dropped and
 counted; the loop never waits on the service. Pickles are safe here: both ends are this
 program (the service is the loop's own child), nothing from a socket is ever unpickled.
 
-The loop's statistics live in a shared-memory LoopStats (``LoopEnd.stats``, attached read-only
-as ``ServiceEnd.stats``): the status the loop sends is raw numbers (pneuservo.daemon.status),
-and the service computes the percentiles from the shared histograms.
+The status and the loop's statistics live in shared memory, not in a pipe: the loop
+publishes its raw status snapshot in a pneuservo.daemon.status.Slot (``LoopEnd.status``;
+the service reads the latest, ``ServiceEnd.last_status``) and records into a shared LoopStats
+(``LoopEnd.stats``, attached read-only as ``ServiceEnd.stats``), from which the service
+computes the percentiles.
 
 ``make_channels()`` runs in the loop process before the service is spawned; the ServiceEnd
 pickles into the spawned child (its fds are passed with multiprocessing's DupFd), and the
@@ -169,7 +171,8 @@ class _Receiver:
 class LoopEnd:
     """The loop process's side. Every method is non-blocking and cheap when idle."""
 
-    def __init__(self, cmd_r: int, rep_w: int, evt_w: int, telemetry: Any = None, stats: Any = None) -> None:
+    def __init__(self, cmd_r: int, rep_w: int, evt_w: int, telemetry: Any = None, stats: Any = None,
+                 slot: Any = None) -> None:
         self._cmd = _Receiver(cmd_r)
         self._rep = _Sender(rep_w, LOOP_PENDING)
         self._evt = _Sender(evt_w, LOOP_PENDING)
@@ -177,6 +180,7 @@ class LoopEnd:
         self._poll.register(cmd_r, select.POLLIN)
         self.telemetry = telemetry  # telemetry.Ring (writer side) or None
         self.stats = stats  # a shared LoopStats (the creator's side) or None
+        self.slot = slot  # the status Slot (writer)
         self.bad_commands = 0
         self.service: tuple[str, str] | None = None  # ("ready", socket path) or ("failed", reason)
         self.dropped_status = 0
@@ -251,7 +255,7 @@ class LoopEnd:
 
     def status(self, snap: tuple | dict) -> None:
         """Publish the status: a pneuservo.daemon.status snapshot (raw numbers)."""
-        if not self._evt.send(("status", snap)):
+        if not self.slot.publish(snap, time.monotonic()):
             self.dropped_status += 1
 
     def request_reload(self) -> None:
@@ -271,6 +275,9 @@ class LoopEnd:
             getattr(ring, "unlink", lambda: None)()
         if self.stats is not None:
             self.stats.close()  # unlinked; the service's read-only mapping stays until it exits
+        if self.slot is not None:
+            self.slot.close()
+            self.slot = None
 
     def __enter__(self) -> "LoopEnd":
         return self
@@ -280,19 +287,21 @@ class LoopEnd:
 
 
 def _rebuild_service_end(cmd_w: Any, rep_r: Any, evt_r: Any, ring_name: str | None,
-                         stats_name: str | None = None) -> "ServiceEnd":
-    return ServiceEnd(cmd_w.detach(), rep_r.detach(), evt_r.detach(), ring_name, stats_name)
+                         stats_name: str | None, slot_name: str) -> "ServiceEnd":
+    end = ServiceEnd(cmd_w.detach(), rep_r.detach(), evt_r.detach(), ring_name, stats_name, slot_name)
+    end.attach()  # now, while the loop waits for the service's report: it unlinks them when it stops
+    return end
 
 
 class ServiceEnd:
     """The service process's side: reads everything the loop sends, queues commands.
 
     Messages from ``receive()``/``wait()``: ("reply", req_id, ok, result, error),
-    ("event", name, wall_time, fields), ("status", d), ("reload",). The latest status is
-    also kept in ``last_status`` (with ``status_time``, monotonic)."""
+    ("event", name, wall_time, fields), ("reload",). The latest status is ``last_status``
+    (published at ``status_time``, monotonic), read from the status Slot."""
 
     def __init__(self, cmd_w: int, rep_r: int, evt_r: int, ring_name: str | None = None,
-                 stats_name: str | None = None) -> None:
+                 stats_name: str | None = None, slot_name: str = "") -> None:
         self._cmd = _Sender(cmd_w, SERVICE_PENDING)
         self._rep = _Receiver(rep_r)
         self._evt = _Receiver(evt_r)
@@ -300,14 +309,14 @@ class ServiceEnd:
         self._ring: Any = None
         self.stats_name = stats_name
         self._stats: Any = None
-        self.last_status: tuple | dict | None = None
-        self.status_time = 0.0
+        self.slot_name = slot_name
+        self._slot: Any = None
 
     def __reduce__(self) -> tuple:
         from multiprocessing.reduction import DupFd
 
         return _rebuild_service_end, (DupFd(self._cmd.fd), DupFd(self._rep.fd), DupFd(self._evt.fd),
-                                      self.ring_name, self.stats_name)
+                                      self.ring_name, self.stats_name, self.slot_name)
 
     @property
     def telemetry(self) -> Any:
@@ -326,6 +335,31 @@ class ServiceEnd:
 
             self._stats = LoopStats.attach(self.stats_name)
         return self._stats
+
+    def attach(self) -> None:
+        """Map the loop's shared status slot and statistics (the service does at start-up)."""
+        from pneuservo.daemon.status import Slot
+
+        if self._slot is None and self.slot_name:
+            self._slot = Slot.attach(self.slot_name)
+        self.stats  # noqa: B018 - attaches
+
+    def _status(self) -> tuple[Any, float] | None:
+        if self._slot is None:
+            self.attach()
+        return self._slot.read() if self._slot is not None else None
+
+    @property
+    def last_status(self) -> Any:
+        """The loop's latest status snapshot, or None before the first."""
+        st = self._status()
+        return None if st is None else st[0]
+
+    @property
+    def status_time(self) -> float:
+        """When the latest status was published (CLOCK_MONOTONIC, s); 0 before the first."""
+        st = self._status()
+        return 0.0 if st is None else st[1]
 
     @property
     def closed(self) -> bool:
@@ -377,9 +411,7 @@ class ServiceEnd:
             if not isinstance(m, tuple) or not m:
                 self._evt.bad += 1
                 continue
-            if m[0] == "status" and len(m) == 2 and isinstance(m[1], (tuple, dict)):
-                self.last_status, self.status_time = m[1], time.monotonic()
-            elif not ((m[0] == "event" and len(m) == 4) or m == ("reload",)):
+            if not ((m[0] == "event" and len(m) == 4) or m == ("reload",)):
                 self._evt.bad += 1
                 continue
             out.append(m)
@@ -402,6 +434,9 @@ class ServiceEnd:
         if ring is not None:
             ring.close()
         self._stats = None
+        slot, self._slot = self._slot, None
+        if slot is not None:
+            slot.close()
 
     def __enter__(self) -> "ServiceEnd":
         return self
@@ -430,6 +465,9 @@ def make_channels(telemetry: Any = 1 << 15, period: float | None = None) -> tupl
         from pneuservo.daemon.stats import LoopStats
 
         stats = LoopStats.create(period, shared=True)
-    loop = LoopEnd(cmd_r, rep_w, evt_w, ring, stats)
-    service = ServiceEnd(cmd_w, rep_r, evt_r, getattr(ring, "name", None), getattr(stats, "name", None))
+    from pneuservo.daemon.status import Slot
+
+    slot = Slot.create()
+    loop = LoopEnd(cmd_r, rep_w, evt_w, ring, stats, slot)
+    service = ServiceEnd(cmd_w, rep_r, evt_r, getattr(ring, "name", None), getattr(stats, "name", None), slot.name)
     return loop, service
