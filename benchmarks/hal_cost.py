@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import sys
 import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rt_env import finish, provenance  # noqa: E402
 
 from hal.config import CanConfig
 from hal.drivers.can_link import CanLink
@@ -145,7 +147,9 @@ def main() -> int:
     ap.add_argument("--no-udp", action="store_true", help="skip udp_multicast")
     ap.add_argument("--udp-only", action="store_true", help=argparse.SUPPRESS)  # inside the namespace
     ap.add_argument("--group", default="239.74.163.2", help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
+    meta = provenance("benchmarks/hal_cost.py", sys.argv[1:])
     if args.udp_only:
         print(json.dumps(bus_rows("udp_multicast", args.group, args.n)))
         return 0
@@ -153,10 +157,10 @@ def main() -> int:
     if not args.no_udp:
         rows += udp_in_netns(args.n)
     print(table(rows))
-    meta = {"python": platform.python_version(), "machine": platform.machine(), "n": args.n,
-            "note": "per call, perf_counter_ns; shared machine, p99 is noisy"}  # fmt: skip
-    OUT.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    print(f"written to {OUT}")
+    res = {**finish(meta), "n": args.n, "note": "per call, perf_counter_ns; shared machine, p99 is noisy",
+           "rows": rows}
+    args.out.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"written to {args.out}")
     return 0
 
 

@@ -1,27 +1,32 @@
-"""The daemon loop's wake-up latency against cyclictest, idle and with the other core loaded.
+"""The daemon loop's latency against cyclictest, like for like, idle and with the other core loaded.
 
 A benchmark, not a test: it measures this machine (a shared 2-core KVM guest), hence ratios.
 
-    python benchmarks/loop_latency.py                    # 30 000 cycles per run, 3 repeats: ~10 min
-    python benchmarks/loop_latency.py --cycles 5000      # what benchmarks/run_all.py runs by default
-    python benchmarks/loop_latency.py --quick            # smoke run: 300 cycles, 1 repeat
+    python benchmarks/loop_latency.py                    # 30 000 cycles per run, 1 repeat: ~4 min
+    python benchmarks/loop_latency.py --repeats 3        # medians of 3 repeats: ~11 min
+    python benchmarks/loop_latency.py --quick            # smoke run: 1000 cycles, spins 0,200
 
 Each repeat runs back to back, for the same number of 1 ms cycles, each at SCHED_FIFO 50
 pinned to CPU 0:
 - reference: ``cyclictest -m -p 50 -i 1000 -h 2000 -q -l N -a 0`` (Debian rt-tests), its
   histogram parsed;
-- sim: ``pneuservo run`` on the in-process simulated rig, enabled, tracking a sine;
-- sim_dma: the same while this process holds /dev/cpu_dma_latency at 0, as cyclictest does;
-- udp: ``pneuservo run -i udp_multicast`` against ``pneuservo sim-plant`` (SCHED_FIFO 40,
-  CPU 1) in a private network namespace (hal.bench.netns), same trajectory.
-The loop's figures are its own LoopStats (the JSON summary ``pneuservo run`` prints): wake
-latency = wake - deadline after the sleep and the spin, cyclictest's after clock_nanosleep.
-Percentiles are the upper edge of their 1 us bin for both (LoopStats' convention). cyclictest
-holds /dev/cpu_dma_latency at 0 while it runs; the daemon does not (hence sim_dma).
-Loaded: the same with a hog on CPU 1 (busy loop + 32 MiB copies; it ends by itself). Overruns
-per 1e4 cycles are the loop's, classified from its telemetry. Spin sweep: realtime.spin = 0,
-50, 100, 200 us on the in-process loop: its CPU time per wall second (getrusage, the summary's
-``cpu``) and the latency tail it buys.
+- sim: the daemon's loop (benchmarks/daemon_runs.py: run_loop, as `pneuservo run`) on the
+  in-process simulated rig, enabled, tracking a sine;
+- udp: the same on udp_multicast against ``pneuservo sim-plant`` in a network namespace.
+The loop's figures are Loop.run's own LoopStats:
+- sleep: when its sleep returned, against the time it asked to wake (deadline - spin): what
+  cyclictest measures of its own clock_nanosleep, so the like-for-like figure;
+- wake: wake - deadline after the spin;
+- write: deadline to the command written to the rig (wake latency + read + control + write):
+  when the command leaves for the valve, the headline figure.
+Percentiles are the upper edge of their 1 us bin for all (LoopStats' convention).
+Overruns: the loop's own count, against cyclictest's wake-ups later than the loop's slack in
+the same repeat (slack = period - the loop's whole-cycle p99: a sleep that much late makes
+the loop miss its deadline), and the stall histogram (wake-ups later than 100 us ... 2 ms,
+per 1e4, cyclictest's and the loop's wake latency from its telemetry).
+Loaded: the same with a hog on CPU 1 (busy loop + 32 MiB copies; it ends by itself).
+Spin sweep: realtime.spin = 0, 50, 100, 200 us on the in-process loop (shorter runs): the
+loop's CPU time per wall second (getrusage) and the latencies it buys.
 
 Results: a table on stdout and benchmarks/loop_latency.json.
 """
@@ -32,27 +37,24 @@ import argparse
 import contextlib
 import json
 import math
-import os
-import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # rt_env, beside this file, however it is run
-from rt_env import LOOP_CPU, PRIORITY, RtWatch, cyclictest, dma_latency_zero, machine
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the siblings, however this is run
+import daemon_runs
+from rt_env import LOOP_CPU, PRIORITY, RtWatch, beyond, cyclictest, finish, provenance
 
-REPO = Path(__file__).resolve().parent.parent
 OUT = Path(__file__).with_name("loop_latency.json")
-PNEUSERVO = [sys.executable, "-m", "pneuservo.cli.main"]
 HOG_CPU = 1
-DSP_PRIORITY = 40  # sim-plant: below the loop, above the hog and everything SCHED_OTHER
-TRAJECTORY = "sine:amplitude=0.05,frequency=1"
-KEYS = ("p50", "p99", "p99.9", "max")
+KEYS = daemon_runs.KEYS
+LATENCIES = ("sleep", "wake", "write")
+PATHS = ("sim", "udp")
+PERIOD_US = 1000.0
 HOG = """
 import os, sys, time
 os.sched_setaffinity(0, {int(sys.argv[1])})
@@ -63,103 +65,6 @@ while time.monotonic() < end:
         pass
     b[:] = a
 """
-
-
-# -- the daemon's loop ------------------------------------------------------------------
-
-def run_args(cycles: int, spin_us: float) -> list[str]:
-    return ["run", "--duration", f"{cycles / 1000:g}", "--trajectory", TRAJECTORY,
-            "--set", f"realtime.priority={PRIORITY}", "--set", f"realtime.cpus=[{LOOP_CPU}]",
-            "--set", f"realtime.spin={spin_us * 1e-6:g}",
-            "--set", "safety.overrun_max=100000"]  # a burst of host stalls must not stop the measurement
-
-
-def last_json(text: str) -> dict:
-    for line in reversed(text.strip().splitlines()):
-        if line.startswith("{"):
-            return json.loads(line)
-    raise RuntimeError(f"pneuservo run printed no summary: {text[-500:]!r}")
-
-
-def classify_overruns(record: Path) -> dict[str, Any]:
-    """From the run's telemetry: each overrun is a wake more than a period late (the process
-    did not run: a stall or preemption while it slept or spun), or a cycle that started late
-    because the previous one's work ran past the deadline (or was preempted during it)."""
-    import numpy as np
-
-    a = np.load(record)
-    idx = np.flatnonzero(np.diff(a["overruns"], prepend=0.0) > 0)
-    late = a["wake_latency"][idx] > 1e-3
-    work = a["t_read"] + a["t_control"] + a["t_write"]
-    before = idx[~late] - 1
-    prev = work[before[before >= 0]]
-    return {"late_wake": int(late.sum()), "in_cycle": int((~late).sum()),
-            "late_wake_max_us": round(float(a["wake_latency"][idx][late].max() * 1e6), 0) if late.any() else 0.0,
-            "prev_work_max_us": round(float(prev.max() * 1e6), 1) if prev.size else 0.0,
-            "first_at_s": round(float(a["t"][idx[0]]), 3) if idx.size else None}
-
-
-def loop_figures(summary: dict, cycles_asked: int) -> dict[str, Any]:
-    """The loop's own LoopStats, in us."""
-    loop = summary["loop"]
-    lat = loop["wake_latency"]
-    n = loop["cycles"]
-    out: dict[str, Any] = {"cycles": n, **{k: round(lat[k] * 1e6, 3) for k in KEYS}}
-    out["overruns"] = loop["overruns"]
-    out["missed"] = loop["missed"]
-    out["overruns_per_1e4"] = 1e4 * loop["overruns"] / max(n, 1)
-    out["cpu_per_s"] = summary["cpu"]
-    out["compute_p99_us"] = {k: round(v["p99"] * 1e6, 1) for k, v in loop["phases"].items()}
-    out["cycle_p99_us"] = round(loop["cycle"]["p99"] * 1e6, 1)
-    out["cycle_p999_us"] = round(loop["cycle"]["p99.9"] * 1e6, 1)
-    out["final_state"] = summary.get("state")
-    if n < 0.9 * cycles_asked:
-        out["warning"] = f"only {n} of {cycles_asked} cycles ran"
-    return out
-
-
-def loop_sim(cycles: int, spin_us: float = 200.0) -> dict[str, Any]:
-    with tempfile.TemporaryDirectory() as d:
-        extra = ["--socket", f"{d}/s.sock", "--set", f"telemetry.directory={d}", "--record", "run.npy"]
-        res = subprocess.run(PNEUSERVO + run_args(cycles, spin_us) + extra, cwd=REPO, capture_output=True,
-                             text=True, timeout=cycles / 1000 + 90, check=False)
-        if res.returncode != 0:
-            raise RuntimeError(f"pneuservo run (sim) failed: {res.stderr.strip()[-800:]}")
-        out = loop_figures(last_json(res.stdout), cycles)
-        out["overrun_kinds"] = classify_overruns(Path(d) / "run.npy")
-    return out
-
-
-def loop_udp(cycles: int, spin_us: float = 200.0) -> dict[str, Any]:
-    from hal.bench.netns import NetNs
-
-    with tempfile.TemporaryDirectory() as d, NetNs() as ns:
-        err = Path(d) / "sim-plant.err"
-        with open(err, "w") as f:  # a file, not a pipe: nobody reads it while the loop runs
-            dsp = ns.popen(["taskset", "-c", str(HOG_CPU)] + PNEUSERVO +
-                           ["sim-plant", "-i", "udp_multicast", "-c", ns.group, "--realtime", str(DSP_PRIORITY)],
-                           cwd=REPO, stdout=subprocess.PIPE, stderr=f, text=True)
-        t_end = time.monotonic() + 30
-        while "serving" not in err.read_text():  # "sim-plant: serving on ..." once its bus is open
-            if dsp.poll() is not None or time.monotonic() > t_end:
-                raise RuntimeError(f"sim-plant did not start: {err.read_text()[-500:]}")
-            time.sleep(0.05)
-        res = ns.run(PNEUSERVO + run_args(cycles, spin_us) + ["-i", "udp_multicast", "-c", ns.group,
-                                                             "--socket", f"{d}/s.sock", "--set", f"telemetry.directory={d}", "--record", "run.npy"],
-                     cwd=REPO, capture_output=True, text=True, timeout=cycles / 1000 + 90)
-        dsp.send_signal(signal.SIGTERM)
-        dsp_out, _ = dsp.communicate(timeout=20)
-        if res.returncode != 0:
-            raise RuntimeError(f"pneuservo run (udp_multicast) failed: {res.stderr.strip()[-800:]}")
-        summary = last_json(res.stdout)
-        out = loop_figures(summary, cycles)
-        out["overrun_kinds"] = classify_overruns(Path(d) / "run.npy")
-    out["frames"], out["lost"] = summary["rig"]["frames"], summary["rig"]["lost"]
-    try:
-        out["dsp_watchdog_trips"] = last_json(dsp_out).get("watchdog_trips")
-    except RuntimeError:
-        pass
-    return out
 
 
 @contextlib.contextmanager
@@ -175,115 +80,142 @@ def hog(cpu: int, seconds: float) -> Iterator[subprocess.Popen]:
         proc.wait(10)
 
 
-# -- the measurements -------------------------------------------------------------------
-
-def median_figures(runs: list[dict[str, Any]]) -> dict[str, float]:
-    keys = [k for k in runs[0] if isinstance(runs[0][k], (int, float)) and not isinstance(runs[0][k], bool)]
-    return {k: statistics.median(r[k] for r in runs) for k in keys}
-
-
 def ratios(loop: dict[str, float], ref: dict[str, float]) -> dict[str, float]:
     return {k: round(loop[k] / ref[k], 3) if ref[k] > 0 else math.inf for k in KEYS}
 
 
-def scenario(cycles: int, repeats: int, loaded: bool, udp: bool, log) -> dict[str, Any]:
-    """Repeats of (cyclictest, sim loop, udp loop), back to back; medians over repeats, and
-    the median of the per-repeat ratios (each against the cyclictest of the same repeat)."""
-    per: dict[str, list[dict]] = {"cyclictest": [], "sim": [], "sim_dma": [], "udp": []}
+def compare(ref: dict[str, Any], loop: dict[str, Any]) -> dict[str, Any]:
+    """One loop run against the cyclictest of its repeat: ratios of each latency, overruns
+    against cyclictest's wake-ups beyond the loop's slack, the stall histogram."""
+    n_ref = max(ref["cycles"], 1)
+    slack = PERIOD_US - loop["cycle"]["p99"]
+    late = beyond(ref, slack)
+    return {"ratio": {k: ratios(loop[k], ref) for k in LATENCIES},
+            "slack_us": round(slack, 1), "cyclictest_beyond_slack": late,
+            "cyclictest_beyond_slack_per_1e4": round(1e4 * late / n_ref, 2),
+            "overruns_per_1e4": round(loop["overruns_per_1e4"], 2),
+            "stalls_per_1e4": {"cyclictest": {str(e): round(1e4 * beyond(ref, e) / n_ref, 2)
+                                              for e in daemon_runs.STALLS_US},
+                               "loop_wake": loop["wake_beyond_us_per_1e4"]}}
+
+
+def scenario(cycles: int, repeats: int, loaded: bool, paths: tuple[str, ...], log) -> dict[str, Any]:
+    """Repeats of (cyclictest, each loop path), back to back; each loop compared with the
+    cyclictest of its own repeat; medians over the repeats."""
+    runs: list[dict[str, Any]] = []
     for r in range(repeats):
-        bound = 3 * (cycles / 1000) + 3 * 15 + 30  # the three runs with their start-up, generously
+        bound = (1 + len(paths)) * (cycles / 1000 + 40)  # the runs with their start-up, generously
         with (hog(HOG_CPU, bound) if loaded else contextlib.nullcontext()):
             time.sleep(0.5 if loaded else 0.0)  # the hog running before the measurement starts
-            per["cyclictest"].append(cyclictest(cycles))
-            per["sim"].append(loop_sim(cycles))
-            with dma_latency_zero() as held:  # the loop on cyclictest's footing
-                if held:
-                    per["sim_dma"].append(loop_sim(cycles))
-            if udp:
-                per["udp"].append(loop_udp(cycles))
-        log(f"{'loaded' if loaded else 'idle'} repeat {r + 1}/{repeats}: " + ", ".join(
-            f"{k} p99 {v[-1]['p99']:.0f} us" for k, v in per.items() if v))
-    out: dict[str, Any] = {"runs": per}
-    for k, v in per.items():
-        if v:
-            out[k] = median_figures(v)
-    for k in ("sim", "sim_dma", "udp"):
-        if per[k]:
-            rs = [ratios(a, b) for a, b in zip(per[k], per["cyclictest"])]
-            out[f"ratio_{k}"] = {q: statistics.median(r[q] for r in rs) for q in KEYS}
+            rep: dict[str, Any] = {"cyclictest": cyclictest(cycles)}
+            for p in paths:
+                rep[p] = daemon_runs.run(p, cycles)
+                rep[f"{p}_vs_cyclictest"] = compare(rep["cyclictest"], rep[p])
+        runs.append(rep)
+        log(f"{'loaded' if loaded else 'idle'} repeat {r + 1}/{repeats}: cyclictest p99 "
+            f"{rep['cyclictest']['p99']:.0f} us; " + "; ".join(
+                f"{p} sleep/wake/write p99 {rep[p]['sleep']['p99']:.0f}/{rep[p]['wake']['p99']:.0f}/"
+                f"{rep[p]['write']['p99']:.0f} us, cycle p99 {rep[p]['cycle']['p99']:.0f} us, "
+                f"overruns {rep[p]['overruns']}" for p in paths))
+    return {"runs": runs, "median": medians(runs, paths)}
+
+
+def _med(values: list[float]) -> float:
+    return round(statistics.median(values), 3)
+
+
+def medians(runs: list[dict[str, Any]], paths: tuple[str, ...]) -> dict[str, Any]:
+    """Medians over the repeats: of each figure, and of the per-repeat ratios and counts."""
+    ct = [r["cyclictest"] for r in runs]
+    out: dict[str, Any] = {"cyclictest": {k: _med([c[k] for c in ct]) for k in (*KEYS, "late_per_1e4")}}
+    for p in paths:
+        lp = [r[p] for r in runs]
+        cmp_ = [r[f"{p}_vs_cyclictest"] for r in runs]
+        m: dict[str, Any] = {lat: {k: _med([x[lat][k] for x in lp]) for k in KEYS} for lat in LATENCIES}
+        m["ratio"] = {lat: {k: _med([c["ratio"][lat][k] for c in cmp_]) for k in KEYS} for lat in LATENCIES}
+        m["cycle"] = {k: _med([x["cycle"][k] for x in lp]) for k in KEYS}
+        m["compute"] = {k: _med([x["compute"][k] for x in lp]) for k in KEYS}
+        m["phases_p99"] = {ph: _med([x["phases"][ph]["p99"] for x in lp]) for ph in lp[0]["phases"]}
+        for k in ("overruns_per_1e4", "cyclictest_beyond_slack_per_1e4", "slack_us"):
+            m[k] = _med([c[k] for c in cmp_])
+        m["cpu_per_s"] = _med([x["cpu_per_s"] for x in lp])
+        out[p] = m
     return out
 
 
 def spin_sweep(cycles: int, spins: list[float], log) -> list[dict[str, Any]]:
     rows = []
     for s in spins:
-        f = loop_sim(cycles, s)
-        rows.append({"spin_us": s, "cpu_per_s": round(f["cpu_per_s"], 4),
-                     **{k: f[k] for k in KEYS}, "overruns_per_1e4": f["overruns_per_1e4"]})
-        log(f"spin {s:g} us: cpu {f['cpu_per_s'] * 100:.1f} % of a core, p50 {f['p50']:.0f} "
-            f"p99 {f['p99']:.0f} p99.9 {f['p99.9']:.0f} max {f['max']:.0f} us")
+        f = daemon_runs.run("sim", cycles, s)
+        rows.append({"spin_us": s, "cycles": f["cycles"], "cpu_per_s": round(f["cpu_per_s"], 4),
+                     **{lat: f[lat] for lat in LATENCIES}, "overruns_per_1e4": f["overruns_per_1e4"]})
+        log(f"spin {s:g} us: cpu {f['cpu_per_s'] * 100:.1f} % of a core, sleep p99 {f['sleep']['p99']:.0f}, "
+            f"wake p99 {f['wake']['p99']:.0f}, write p99 {f['write']['p99']:.0f} us")
     return rows
 
 
-def measure(cycles: int, repeats: int, spins: list[float], udp: bool = True, log=print) -> dict[str, Any]:
-    t0 = time.monotonic()
+def measure(cycles: int, repeats: int, spins: list[float], spin_cycles: int, paths: tuple[str, ...],
+            log=print) -> dict[str, Any]:
     try:
         cpuidle = Path("/sys/devices/system/cpu/cpuidle/current_driver").read_text().strip()
     except OSError:
         cpuidle = "none"
-    result: dict[str, Any] = {"machine": machine(), "cpuidle": cpuidle, "cycles": cycles, "repeats": repeats,
-                              "priority": PRIORITY, "loop_cpu": LOOP_CPU, "hog_cpu": HOG_CPU}
+    result: dict[str, Any] = {"cpuidle": cpuidle, "cycles": cycles, "repeats": repeats, "paths": list(paths),
+                              "priority": PRIORITY, "loop_cpu": LOOP_CPU, "hog_cpu": HOG_CPU,
+                              "period_us": PERIOD_US, "spin_us": daemon_runs.SPIN_US}
     watch = RtWatch()
     try:
-        result["idle"] = scenario(cycles, repeats, False, udp, log)
-        result["loaded"] = scenario(cycles, repeats, True, udp, log)
-        result["spin"] = spin_sweep(cycles, spins, log)
+        result["idle"] = scenario(cycles, repeats, False, paths, log)
+        result["loaded"] = scenario(cycles, repeats, True, paths, log)
+        result["spin"] = spin_sweep(spin_cycles, spins, log) if spins else []
+        result["spin_cycles"] = spin_cycles
     finally:
         seen = watch.stop()
     # other sessions' real-time processes seen during the run, with the seconds each was seen
     result["foreign_rt_seconds"] = dict(sorted(seen.items(), key=lambda kv: -kv[1]))
-    result["wall_s"] = round(time.monotonic() - t0, 1)
-    result["load_average_1min_end"] = round(os.getloadavg()[0], 2)
     return result
 
 
 def table(res: dict[str, Any]) -> str:
-    lines = [f"wake-up latency [us], median of {res['repeats']} repeats of {res['cycles']} cycles"]
-    lines.append(f"{'':22}{'p50':>8}{'p99':>8}{'p99.9':>9}{'max':>9}{'late/1e4':>14}")
+    lines = [f"latency [us], median of {res['repeats']} repeats of {res['cycles']} cycles (ratio to cyclictest)"]
+    lines.append(f"{'':26}{'p50':>8}{'p99':>8}{'p99.9':>9}{'max':>9}")
     for sc in ("idle", "loaded"):
-        d = res[sc]
-        for k in ("cyclictest", "sim", "sim_dma", "udp"):
-            if k in d:
-                f = d[k]
-                ov = f"{f.get('overruns_per_1e4', f.get('late_per_1e4', 0.0)):14.2f}"
-                lines.append(f"{sc + ' ' + k:22}{f['p50']:8.0f}{f['p99']:8.0f}{f['p99.9']:9.0f}{f['max']:9.0f}{ov}")
-            if f"ratio_{k}" in d:
-                r = d[f"ratio_{k}"]
-                lines.append(f"{'  ratio to cyclictest':22}{r['p50']:8.2f}{r['p99']:8.2f}{r['p99.9']:9.2f}{r['max']:9.2f}")
-    lines.append(f"{'spin us':>8}{'cpu %':>8}{'p50':>8}{'p99':>8}{'p99.9':>9}{'max':>9}")
+        m = res[sc]["median"]
+        c = m["cyclictest"]
+        lines.append(f"{sc + ' cyclictest':26}{c['p50']:8.0f}{c['p99']:8.0f}{c['p99.9']:9.0f}{c['max']:9.0f}")
+        for p in res["paths"]:
+            for lat in LATENCIES:
+                f, r = m[p][lat], m[p]["ratio"][lat]
+                lines.append(f"{sc + ' ' + p + ' ' + lat:26}{f['p50']:8.0f}{f['p99']:8.0f}{f['p99.9']:9.0f}"
+                             f"{f['max']:9.0f}   ({r['p99']:.2f} at p99, {r['p99.9']:.2f} at p99.9)")
+            lines.append(f"{'':26}overruns {m[p]['overruns_per_1e4']:.2f} / 1e4, cyclictest beyond the slack "
+                         f"({m[p]['slack_us']:.0f} us) {m[p]['cyclictest_beyond_slack_per_1e4']:.2f} / 1e4")
     for r in res["spin"]:
-        lines.append(f"{r['spin_us']:8.0f}{r['cpu_per_s'] * 100:8.1f}{r['p50']:8.0f}{r['p99']:8.0f}"
-                     f"{r['p99.9']:9.0f}{r['max']:9.0f}")
+        lines.append(f"spin {r['spin_us']:4.0f} us: cpu {r['cpu_per_s'] * 100:5.1f} %, sleep p99 {r['sleep']['p99']:.0f}, "
+                     f"wake p99 {r['wake']['p99']:.0f}, write p99 {r['write']['p99']:.0f} us")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=30_000, help="1 ms cycles per run (default 30000 = 30 s)")
-    ap.add_argument("--repeats", type=int, default=3, help="back-to-back repeats (medians are quoted)")
+    ap.add_argument("--repeats", type=int, default=1, help="back-to-back repeats (medians are quoted)")
     ap.add_argument("--spins", default="0,50,100,200", help="spin settings [us] for the CPU-cost sweep")
+    ap.add_argument("--spin-cycles", type=int, default=10_000, help="cycles per spin-sweep run")
     ap.add_argument("--no-udp", action="store_true", help="skip the udp_multicast loop (no netns)")
-    ap.add_argument("--quick", action="store_true", help="smoke run: 300 cycles, 1 repeat, spins 0,200")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 1000 cycles, 1 repeat, spins 0,200")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
+    meta = provenance("benchmarks/loop_latency.py", argv)
     if args.quick:
-        args.cycles, args.repeats, args.spins = 300, 1, "0,200"
+        args.cycles, args.repeats, args.spins, args.spin_cycles = 1000, 1, "0,200", 1000
     spins = [float(s) for s in args.spins.split(",") if s.strip()]
-    if args.cycles < 100 or args.repeats < 1:
-        ap.error("--cycles must be >= 100 and --repeats >= 1")
-    res = measure(args.cycles, args.repeats, spins, udp=not args.no_udp,
+    if args.cycles < 100 or args.repeats < 1 or args.spin_cycles < 100:
+        ap.error("--cycles and --spin-cycles must be >= 100 and --repeats >= 1")
+    paths = ("sim",) if args.no_udp else PATHS
+    res = measure(args.cycles, args.repeats, spins, args.spin_cycles, paths,
                   log=lambda s: print(s, file=sys.stderr, flush=True))
-    res["command"] = "python benchmarks/loop_latency.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    res = {**finish(meta), **res}
     print(table(res))
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     print(f"written to {args.out}")

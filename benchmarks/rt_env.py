@@ -70,6 +70,13 @@ def hist_figures(h: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def beyond(h: dict[str, Any], us: float) -> int:
+    """Wake-ups of a cyclictest histogram later than ``us`` (bin k holds [k, k+1) us; the
+    overflow is beyond 2 ms)."""
+    hist = h["hist"]
+    return sum(c for k, c in hist.items() if int(k) >= us) + h["overflow"]
+
+
 def cyclictest(cycles: int) -> dict[str, Any]:
     exe = shutil.which("cyclictest")
     if exe is None:
@@ -80,9 +87,11 @@ def cyclictest(cycles: int) -> dict[str, Any]:
     if res.returncode != 0:
         raise RuntimeError(f"cyclictest failed ({res.returncode}): {res.stderr.strip()[-500:]}")
     h = parse_cyclictest(res.stdout)
-    late = sum(h["counts"][1000:]) + h["overflow"]  # woke more than a period late: the loop's overrun
-    return {"cycles": h["n"], **hist_figures(h), "late_per_1e4": 1e4 * late / max(h["n"], 1),
-            "command": " ".join(["cyclictest"] + argv[1:])}
+    hist = {str(k): c for k, c in enumerate(h["counts"]) if c}  # the non-empty 1 us bins
+    out = {"cycles": h["n"], **hist_figures(h), "hist": hist, "overflow": h["overflow"],
+           "command": " ".join(["cyclictest"] + argv[1:])}
+    out["late_per_1e4"] = 1e4 * beyond(out, 1000) / max(h["n"], 1)  # woke more than a period late
+    return out
 
 
 def foreign_rt() -> set[str]:
@@ -149,6 +158,41 @@ def dma_latency_zero() -> Iterator[bool]:
         os.close(fd)  # closing withdraws the request
 
 
+def commit() -> str:
+    """The repository's HEAD, '+dirty' if the working tree has changes to tracked files."""
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def provenance(script: str, argv: list[str] | None) -> dict[str, Any]:
+    """What every benchmark JSON records about itself, taken at its start: the date (UTC),
+    the commit, the command line as run, the machine with its load average; ``finish()``
+    adds the load average at the end and the wall time."""
+    import sys
+    import time
+    from datetime import UTC, datetime
+
+    args = sys.argv[1:] if argv is None else argv
+    return {"date": datetime.now(UTC).isoformat(timespec="seconds"), "commit": commit(),
+            "command": " ".join(["python", script, *args]), "machine": machine(), "_t0": time.monotonic()}
+
+
+def finish(meta: dict[str, Any]) -> dict[str, Any]:
+    import time
+
+    meta = dict(meta)
+    meta["wall_s"] = round(time.monotonic() - meta.pop("_t0"), 1)
+    meta["machine"] = {**meta["machine"], "load_average_end": [round(x, 2) for x in os.getloadavg()]}
+    return meta
+
+
 def machine() -> dict[str, Any]:
     """CPU model, cores, virtualisation, kernel, Python, load average (run_all reports it too)."""
     model = platform.processor()
@@ -171,5 +215,4 @@ def machine() -> dict[str, Any]:
         hv = ""
     virt = ", ".join(v for v in (virt, f"{hv} guest" if hv else "") if v and v != "none")
     return {"cpu": model, "cores": os.cpu_count(), "kernel": platform.release(), "python": platform.python_version(),
-            "virtualisation": virt or "none detected", "load_average_start": [round(x, 2) for x in os.getloadavg()],
-            "load_average_1min": round(os.getloadavg()[0], 2)}
+            "virtualisation": virt or "none detected", "load_average_start": [round(x, 2) for x in os.getloadavg()]}

@@ -9,8 +9,9 @@ is the median of repeated runs and each comparison is a ratio taken in the same 
 Measured (closed loop MDSC, estimated feedback, a 5 cm step, 2 s per loop unless stated):
 - scalar: pneuservo.sim.run, one loop, linear and nonlinear plant (setup included);
 - batch: pneuservo.batch.run for N = 1, 10, 100, 1000 columns (Coulomb friction or K1
-  mismatch swept across columns, one noise seed each), against N separate scalar runs
-  (N times the scalar median: the separate runs are independent, so they add);
+  mismatch swept across columns, one noise seed each), against N separate scalar runs of
+  the same N columns, each measured (one pneuservo.sim.run per column, its parameter and
+  seed), wall and CPU time both;
 - batch_1000x2s_wall_s: N = 1000 nonlinear loops of 2 s (target <= 60 s), with a profile;
 - single_nonlinear_realtime_factor: one scalar nonlinear loop (target >= 10), with a profile;
 - solve_ivp: the linear plant under DSC at a 1 kHz zero-order hold, integrated by
@@ -20,23 +21,30 @@ Measured (closed loop MDSC, estimated feedback, a 5 cm step, 2 s per loop unless
   the largest position error against the exact ZOH solution (matrix exponential); the
   cheapest method and tolerance at least as accurate as RK4 is the one compared.
 
+Everything runs on one BLAS/OpenMP thread (the variables below are set before numpy is
+imported): the scalar runs' small matrix products otherwise spread over both cores and use
+about twice their wall time in CPU. CPU time (process_time) is reported beside wall time.
+
 Results are printed as a table and written to benchmarks/sim_throughput.json.
 """
 
 from __future__ import annotations
 
+import os
+
+BLAS_THREADS = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                 "BLIS_NUM_THREADS", "NUMEXPR_NUM_THREADS")}
+os.environ.update(BLAS_THREADS)  # before numpy: one thread, whatever the caller's environment
+
 import argparse
 import cProfile
 import io
 import json
-import os
-import platform
 import pstats
 import statistics
 import sys
 import time
 from collections.abc import Callable
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +59,9 @@ from pneuservo.control.dsc import DSC
 from pneuservo.plant.linear import LinearPlant
 from pneuservo.plant.sensors import SensorParams
 from pneuservo.sim import Scenario, replace_path, run
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rt_env import finish, provenance  # noqa: E402
 
 OUT = Path(__file__).with_name("sim_throughput.json")
 DURATION = 2.0
@@ -108,7 +119,19 @@ def bench_scalar(cfg: Config, repeats: int) -> dict:
     return out
 
 
-def bench_batch(cfg: Config, scalar: dict, sizes: list[int], repeats: int) -> list[dict]:
+def separate_runs(cfg: Config, plant: str, n: int) -> Callable[[], None]:
+    """The batch's N columns as N separate scalar runs: each its swept parameter and seed."""
+    scen, params = batch_args(plant, n)
+    (path, values), = params.items()
+    cfgs = [replace_path(cfg, path, float(v)) for v in values]
+
+    def fn() -> None:
+        for c, sc in zip(cfgs, scen):
+            run(c, sc)
+    return fn
+
+
+def bench_batch(cfg: Config, sizes: list[int], repeats: int) -> list[dict]:
     rows = []
     for plant in ("linear", "nonlinear"):
         for n in sizes:
@@ -116,12 +139,14 @@ def bench_batch(cfg: Config, scalar: dict, sizes: list[int], repeats: int) -> li
             reps = repeats if n * (10 if plant == "nonlinear" else 1) <= 1000 else max(1, min(repeats, 3))
             fn = lambda: batch.run(cfg, scen, params)  # noqa: E731
             wall = median_wall(fn, reps)
-            separate = n * scalar[plant]["wall_s"]
-            separate_cpu = n * scalar[plant]["cpu_s"]
+            sep = separate_runs(cfg, plant, n)
+            sep_reps = repeats if n <= 10 else 1  # N >= 100 separate runs are a median in themselves
+            sep_wall = median_wall(sep, sep_reps)
             rows.append({"plant": plant, "N": n, "repeats": reps, "wall_s": wall, "cpu_s": CPU[id(fn)],
-                         "sim_s_per_wall_s": n * DURATION / wall, "separate_runs_wall_s": separate,
-                         "speedup_vs_separate": separate / wall,
-                         "speedup_vs_separate_cpu": separate_cpu / CPU[id(fn)]})
+                         "sim_s_per_wall_s": n * DURATION / wall, "separate_runs_repeats": sep_reps,
+                         "separate_runs_wall_s": sep_wall, "separate_runs_cpu_s": CPU[id(sep)],
+                         "speedup_vs_separate": sep_wall / wall,
+                         "speedup_vs_separate_cpu": CPU[id(sep)] / CPU[id(fn)]})
     return rows
 
 
@@ -242,10 +267,17 @@ def bench_solve_ivp(repeats: int) -> dict:
     }
 
 
-def machine() -> dict:
-    return {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "host": platform.node(),
-            "python": sys.version.split()[0], "numpy": np.__version__, "scipy": scipy.__version__,
-            "cpus": os.cpu_count(), "platform": platform.platform(), "processor": platform.processor()}
+def versions() -> dict:
+    return {"numpy": np.__version__, "scipy": scipy.__version__}
+
+
+def blas_threads() -> dict | str:
+    """The thread pools numpy's BLAS actually runs, by threadpoolctl if it is installed."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return {k: os.environ[k] for k in BLAS_THREADS}
+    return {p.get("internal_api", "?"): p.get("num_threads") for p in threadpool_info()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -254,33 +286,36 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
+    meta = provenance("benchmarks/sim_throughput.py", argv)
     repeats = 1 if args.quick else args.repeats
-    sizes = [1, 10, 100] if args.quick else [1, 10, 100, 1000]
+    sizes = [1, 10] if args.quick else [1, 10, 100, 1000]
     cfg = Config()
 
     scalar = bench_scalar(cfg, repeats)
-    rows = bench_batch(cfg, scalar, sizes, repeats)
+    rows = bench_batch(cfg, sizes, repeats)
     big_n = sizes[-1]
     scen, params = batch_args("nonlinear", big_n)
     big = next(r for r in rows if r["plant"] == "nonlinear" and r["N"] == big_n)
     p_scen, p_params = batch_args("nonlinear", big_n, duration=0.2)
+    threads = blas_threads()
     batch_profile = profile_top(lambda: batch.run(cfg, p_scen, p_params))
     single_profile = profile_top(lambda: run(cfg, scenario("nonlinear")))
     ivp = bench_solve_ivp(repeats)
 
     result = {
-        "machine": machine(),
+        **finish(meta),
+        "versions": versions(),
+        "blas_threads": threads,
         "batch_1000x2s_wall_s": big["wall_s"] if big_n == 1000 else None,
+        "batch_1000x2s_cpu_s": big["cpu_s"] if big_n == 1000 else None,
         "single_nonlinear_realtime_factor": scalar["nonlinear"]["sim_s_per_wall_s"],
         "single_nonlinear_realtime_factor_cpu": scalar["nonlinear"]["sim_s_per_cpu_s"],
-        "load_average_1min": os.getloadavg()[0],
         "scalar": scalar,
         "batch": rows,
         "solve_ivp": ivp,
         "profile_batch_nonlinear_0.2s": {"N": big_n, "top_tottime": batch_profile},
         "profile_single_nonlinear_2s": {"top_tottime": single_profile},
         "targets": {"batch_1000x2s_wall_s": "<= 60", "single_nonlinear_realtime_factor": ">= 10"},
-        "command": "python benchmarks/sim_throughput.py" + (" --quick" if args.quick else ""),
     }
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print_table(result)
@@ -288,7 +323,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def print_table(r: dict) -> None:
-    print(f"# sim_throughput  {r['machine']['date']}  {r['machine']['host']}  ({r['machine']['cpus']} cpus)")
+    print(f"# sim_throughput  {r['date']}  {r['commit']}  ({r['machine']['cores']} cores, BLAS threads "
+          f"{r['blas_threads']})")
     print(f"{'plant':10} {'mode':8} {'N':>5} {'wall s':>8} {'cpu s':>8} {'sim s/wall s':>13} {'x separate':>11}")
     for plant, s in r["scalar"].items():
         print(f"{plant:10} {'scalar':8} {1:5d} {s['wall_s']:8.3f} {s['cpu_s']:8.3f} {s['sim_s_per_wall_s']:13.2f}"

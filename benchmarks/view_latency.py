@@ -28,8 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import shutil
 import signal
 import subprocess
@@ -46,6 +44,9 @@ sys.path.insert(0, str(REPO))
 from pneuservo.cli.ctl import Client  # noqa: E402
 from pneuservo.daemon.telemetry import load  # noqa: E402
 from pneuservo.errors import CommandError  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rt_env import finish, provenance  # noqa: E402
 
 OUT = Path(__file__).with_name("view_latency.json")
 PNEUSERVO = [sys.executable, "-m", "pneuservo.cli.main"]
@@ -160,6 +161,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="5 s, 1 repeat")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
+    meta = provenance("benchmarks/view_latency.py", sys.argv[1:])
     if args.quick:
         args.seconds, args.repeats = 5.0, 1
     from playwright.sync_api import sync_playwright
@@ -184,10 +186,7 @@ def main() -> int:
             "overruns": int(sum(r["window"]["overruns"] for r in rs)),
         }
     summary["open"]["view_cpu"] = float(np.median([r["view_cpu"] for r in runs if "view_cpu" in r]))
-    result = {"machine": {"node": platform.node(), "cpus": os.cpu_count(),
-                          "kernel": platform.release()},
-              "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "seconds": args.seconds,
-              "repeats": args.repeats, "summary": summary, "runs": runs}
+    result = {**finish(meta), "seconds": args.seconds, "repeats": args.repeats, "summary": summary, "runs": runs}
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"median p99 wake latency: closed {summary['closed']['window_p99_us']:g} us (status "
           f"{summary['closed']['status_p99_us']:g}), open {summary['open']['window_p99_us']:g} us (status "

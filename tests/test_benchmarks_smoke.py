@@ -14,6 +14,7 @@ BENCH = REPO / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
 import cycle_cost
+import report
 import rt_env
 import run_all
 
@@ -67,48 +68,65 @@ def test_profile_summary_counts_only_the_cycle():
     assert incl["Loop.run (pneuservo/daemon/loop.py)"] == 100.0 and incl["Rig.read (hal/rig.py)"] == 30.0
 
 
+@pytest.mark.slow
 def test_cycle_cost_quick(tmp_path):
+    """Every controller on both paths, from the daemon loop's own statistics."""
     out = tmp_path / "cycle_cost.json"
     assert cycle_cost.main(["--quick", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
-    assert set(res["paths"]) == {"inproc", "can"}
+    assert set(res["paths"]) == {"udp", "sim"} and res["commit"] and res["machine"]["load_average_end"]
     for path, kinds in res["paths"].items():
         assert set(kinds) == set(cycle_cost.KINDS)
-        for kind, rows in kinds.items():
-            for name in ("read", "step", "write", "telemetry", "estimator", "controller", "safety", "full cycle"):
-                assert rows[name]["median_us"] > 0, (path, kind, name)
-            # the parts cannot cost more than the whole they are timed inside
-            assert rows["estimator"]["median_us"] + rows["safety"]["median_us"] < rows["step"]["median_us"]
-    assert "plant" in res["paths"]["inproc"]["mdsc"] and "decode" in res["paths"]["can"]["mdsc"]
-    assert res["cycle_compute_p99_us"] == res["paths"]["can"][res["controller"]]["full cycle"]["p99_us"]
+        for kind, r in kinds.items():
+            assert r["cycles"] >= 450, (path, kind)
+            # the whole cycle is the sum of the phases, cycle by cycle: its max bounds theirs
+            assert all(0 < ph["max"] <= r["cycle"]["max"] + 1 for name, ph in r["phases"].items()
+                       if name != "commands"), (path, kind)
+            assert r["write_latency"]["p50"] >= r["compute"]["p50"] - 1  # the write comes after the compute
+    bus = res["paths"]["udp"]
+    assert res["cycle_whole_p99_us"] == max(r["cycle"]["p99"] for r in bus.values())
+    assert res["housekeeping_p99_us"] == max(r["phases"]["housekeeping"]["p99"] for r in bus.values())
+
+
+def test_stall_counts_beyond_the_slack():
+    h = {"hist": {"10": 5, "700": 2, "1500": 1}, "overflow": 3}
+    assert rt_env.beyond(h, 650) == 6 and rt_env.beyond(h, 700) == 6 and rt_env.beyond(h, 701) == 4
+    assert rt_env.beyond(h, 2000) == 3
 
 
 @pytest.mark.slow
 def test_loop_latency_quick_and_report(tmp_path):
     """loop_latency end to end (cyclictest, the loop on the sim and on udp_multicast, loaded,
-    the spin sweep), then run_all rendering the report from it; sim_throughput's JSON is
-    absent here, which the report must say."""
+    the spin sweep), then run_all rendering the report from it with --reuse; the other
+    JSONs are absent here, which the report must say."""
     subprocess.run([sys.executable, str(BENCH / "loop_latency.py"), "--quick", "--out",
-                    str(tmp_path / "loop_latency.json")], cwd=REPO, check=True, timeout=180)
+                    str(tmp_path / "loop_latency.json")], cwd=REPO, check=True, timeout=300)
     lat = json.loads((tmp_path / "loop_latency.json").read_text())
+    assert lat["commit"] and lat["date"] and lat["command"].startswith("python benchmarks/loop_latency.py --quick")
     for sc in ("idle", "loaded"):
-        for k in ("cyclictest", "sim", "sim_dma", "udp"):  # sim_dma: root holds /dev/cpu_dma_latency
-            assert lat[sc][k]["cycles"] >= 250, (sc, k)
-            assert lat[sc][k]["p50"] <= lat[sc][k]["max"]
-        assert lat[sc]["runs"]["udp"][0]["frames"] > 250  # the loop heard sim-plant over the bus
-        assert lat[sc]["ratio_sim"]["p99"] == pytest.approx(lat[sc]["sim"]["p99"] / lat[sc]["cyclictest"]["p99"],
-                                                            rel=1e-2, abs=1e-3)  # rounded to 3 places
+        rep = lat[sc]["runs"][0]
+        assert rep["cyclictest"]["cycles"] == 1000
+        for p in ("sim", "udp"):
+            f = rep[p]
+            assert f["cycles"] >= 900 and f["frames"] > 900, (sc, p)  # on udp: the loop heard sim-plant
+            for k in ("sleep", "wake", "write"):
+                assert f[k]["p50"] <= f[k]["p99"] <= f[k]["max"], (sc, p, k)
+            assert f["write"]["p50"] > f["wake"]["p50"]  # the command leaves after the wake
+            c = rep[f"{p}_vs_cyclictest"]
+            assert c["slack_us"] == pytest.approx(1000 - f["cycle"]["p99"], abs=0.1)
+            assert c["cyclictest_beyond_slack"] == rt_env.beyond(rep["cyclictest"], c["slack_us"])
+            assert c["ratio"]["sleep"]["p99"] == pytest.approx(f["sleep"]["p99"] / rep["cyclictest"]["p99"], rel=1e-2)
     assert [r["spin_us"] for r in lat["spin"]] == [0.0, 200.0]
     assert all(0 < r["cpu_per_s"] < 1.5 for r in lat["spin"])
-    cycle_cost.main(["--quick", "--out", str(tmp_path / "cycle_cost.json")])
-    assert run_all.main(["--reuse", "--out-dir", str(tmp_path)]) == 1  # sim_throughput.json is missing
+    assert run_all.main(["--reuse", "--out-dir", str(tmp_path)]) == 1  # the other JSONs are missing
     rep = json.loads((tmp_path / "report.json").read_text())
-    assert set(run_all.KEYS) <= set(rep)
-    assert rep["loop_p99_us"] == lat["idle"]["sim"]["p99"]
+    assert set(report.KEYS) <= set(rep)
+    assert rep["loop_write_latency_p99_us"] == lat["idle"]["median"]["udp"]["write"]["p99"]
+    assert rep["cyclictest_p99_us"] == lat["idle"]["median"]["cyclictest"]["p99"]
+    assert rep["date"] == lat["date"] and rep["commit"] == lat["commit"] and rep["rendered"]["reuse"]
     assert rep["batch_1000x2s_wall_s"] is None and "sim_throughput" in rep["problems"]
     md = (tmp_path / "REPORT.md").read_text()
-    assert "| full cycle compute (read to write) p99 |" in md and "not measured" in md
-    assert lat["machine"]["kernel"] in md
+    assert "re-rendered with `--reuse`" in md and lat["date"] in md and "not measured" in md
 
 
 def test_run_all_names_a_missing_script(tmp_path):

@@ -31,7 +31,8 @@ def drive_and_rig():
 def test_the_snapshot_is_raw_values_and_the_block_names_every_field(drive_and_rig):
     drive, rig = drive_and_rig
     snap = status.snapshot(drive, rig)
-    assert all(not isinstance(v, dict) for v in snap[0] + snap[1])  # no nested structure from the loop
+    raw = (bool, int, float, str, list, dict, type(None))
+    assert all(isinstance(v, raw) for v in snap[0] + snap[1]), snap  # numbers, names, counts: no objects
     stats = LoopStats(0.001)
     stats.record(0, 5000, 1000, 1000, 1000, 0, 0, 0, False)
     d = status.build(pickle.loads(pickle.dumps(snap)), stats)
