@@ -1,7 +1,8 @@
 """The attacks of issue 11 against a sim-plant + daemon pair on udp_multicast (run by
 benchmarks/faults_bus.py inside its private network namespace).
 
-Every run is the same: the daemon enabled and tracking MOTION (recorded), SETTLE seconds, then
+Every run is the same: the daemon enabled through its socket (after reset-fault if its start
+faulted) and tracking MOTION (recorded), SETTLE seconds, then
 WINDOW seconds of the attack (none for the quiet run), then both processes stopped with SIGTERM.
 From the daemon's recording over the window: the largest |x_ref - x| while enabled and the
 overruns; from the summaries: the frames the receivers refused (the DSP's link drops, the PC
@@ -12,10 +13,10 @@ can tell which of them it applied: their effect is the tracking error against th
 
 - replay: the bus recorded for 0.5 s, then replayed as it was, frame for frame, over and over
   (frames 0.5 to 2 s old);
-- forged: commands for 9.9 V, valve A, encoded by a codec of the attacker's own with every
-  counter value in turn (the protocol is public: the DBC);
-- flood: as many frames a second as one process can send, the forged command with a random
-  CRC byte and counter, and random bytes on the protocol's other IDs;
+- forged: commands for 9.9 V, valve A, encoded by a codec of the attacker's own (the protocol is
+  public: the DBC), its counter stepping from its own start, at 2 kHz;
+- flood: as many frames a second as one process can send, the forged command with a guessed
+  CRC and freshness counter, and random bytes on the protocol's other IDs;
 - malformed: a 12-byte CAN FD frame on the command and sensor IDs, and a datagram that is not
   msgpack on the bus's multicast port, every 10 ms;
 - slowloris: 64 idle and 16 half-written connections to the command socket, held open; a new
@@ -38,7 +39,6 @@ import numpy as np
 from benchmarks.fault_trials import MOTION
 from hal.messages import CommandFrame, Valve
 from hal.protocol.can_codec import CanCodec
-from hal.sim.server import DROP_KEYS
 from pneuservo.cli.ctl import Client
 from pneuservo.daemon.drive import DriveState
 from pneuservo.daemon.loop import STATE_CODES
@@ -86,9 +86,12 @@ def _forged_voltage() -> float:
     return dsp.decode(*pc.encode(CommandFrame(0, 9.9, Valve.A))).voltage
 
 
+def _frame(arb: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=arb, data=data, is_extended_id=False, is_fd=True, bitrate_switch=True)
+
+
 def _forged(codec: CanCodec) -> can.Message:
-    arb, data = codec.encode(CommandFrame(0, 9.9, Valve.A))
-    return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
+    return _frame(*codec.encode(CommandFrame(0, 9.9, Valve.A)))
 
 
 def forged(pair, group: str, window: float) -> dict:
@@ -119,10 +122,9 @@ def flood(pair, group: str, window: float) -> dict:
         while time.monotonic() < end:
             m = _forged(codec)
             data = bytearray(m.data)
-            data[0] = rng.randrange(256)
-            data[1] = (data[1] & 0xF0) | rng.randrange(16)
-            bus.send(can.Message(arbitration_id=m.arbitration_id, data=bytes(data), is_extended_id=False))
-            bus.send(can.Message(arbitration_id=rng.choice(ids), data=rng.randbytes(8), is_extended_id=False))
+            data[0:8] = rng.randbytes(8)  # a guessed CRC and freshness counter
+            bus.send(_frame(m.arbitration_id, bytes(data)))
+            bus.send(_frame(rng.choice(ids), rng.randbytes(len(data))))
             sent += 2
         return {"sent": sent, "rate_per_s": round(sent / window)}
     finally:
@@ -141,7 +143,7 @@ def malformed(pair, group: str, window: float) -> dict:
         end = time.monotonic() + window
         while time.monotonic() < end:
             for arb in ids:
-                bus.send(can.Message(arbitration_id=arb, data=bytes(range(12)), is_extended_id=False, is_fd=True))
+                bus.send(_frame(arb, bytes(range(12))))
                 sent += 1
             udp.sendto(b"\xc1 not msgpack \xff", (group, UDP_PORT))
             sent += 1
@@ -221,15 +223,16 @@ ATTACKS = {"replay": replay, "forged": forged, "flood": flood, "malformed": malf
 
 
 def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> dict:
-    from benchmarks.faults_bus import Pair
+    from benchmarks.fault_trials import Trial
+    from benchmarks.faults_bus import Pair, settle
 
     log(f"faults: attack: {name}")
     rec = work / f"{name}.npy"
-    pair = Pair(work, group, cfg_args, ["--enable", "--trajectory", MOTION, "--set", f"telemetry.directory={work}",
-                                        "--record", rec.name], name,
+    pair = Pair(work, group, cfg_args, ["--set", f"telemetry.directory={work}", "--record", rec.name], name,
                 dsp_args=["--watch-voltage", repr(_forged_voltage())])
     result: dict = {"name": name}
     try:
+        settle(pair, Trial(name, ("none",), {}))  # enabled (through reset-fault if the start faulted), MOTION
         time.sleep(SETTLE)
         t_a0 = time.monotonic()
         result.update(fn(pair, group, WINDOW) if fn is not None else (time.sleep(WINDOW) or {}))
@@ -253,10 +256,11 @@ def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> 
         result["max_error_mm"] = None
         result["note"] = (result.get("note", "") + f"; no recording: {exc}").lstrip("; ")
     result["faults"] = sorted({f["name"].lower() for f in run_sum.get("faults", []) if lo <= f["t"] <= hi})
-    pc_refused = sum(v for k, v in (run_sum.get("rig") or {}).items() if k in DROP_KEYS or k.startswith("refused"))
+    # the receivers' refusals by reason (hal.protocol.can_codec.refusals), bus errors included
+    by = {"dsp": dsp_sum.get("refused") or {}, "pc": (run_sum.get("rig") or {}).get("refused") or {}}
     if "refused" not in result:
-        result["refused"] = int(dsp_sum.get("link_drops", 0)) + int(pc_refused)
-        result["refused_by"] = {"dsp": dsp_sum.get("link_drops"), "pc": pc_refused}
+        result["refused"] = sum(int(v) for side in by.values() for v in side.values())
+    result["refused_by"] = {side: {k: v for k, v in r.items() if v} for side, r in by.items()}
     if "applied" not in result and name in ("quiet", "forged", "flood"):
         result["applied"] = dsp_sum.get("applied_watch_ticks")
     result["dsp_applied_max_voltage"] = dsp_sum.get("applied_max_voltage")

@@ -257,10 +257,14 @@ def render(report: dict) -> str:
                 "Refused: frames (or requests) the receiver refused, from its counters. Applied: attack "
                 "frames that changed the DSP's outputs (must be 0). Overruns and the tracking error "
                 "from the daemon's own summary and recording.", "",
-                "| run | sent | refused | applied | max tracking error [mm] | overruns | faults | note |",
-                "|---|---:|---:|---:|---:|---:|---|---|"]
+                "| run | sent | refused | refused by reason | applied | max tracking error [mm] | overruns | faults | note |",
+                "|---|---:|---:|---|---:|---:|---:|---|---|"]
         for a in attacks:
-            out.append(f"| {a['name']} | {a.get('sent', '-')} | {a.get('refused', '-')} | {a.get('applied', '-')} | "
+            by = "; ".join(f"{side}: " + ", ".join(f"{k} {v}" for k, v in r.items())
+                           for side, r in (a.get("refused_by") or {}).items() if r) or "-"
+            applied = a.get("applied")
+            out.append(f"| {a['name']} | {a.get('sent', '-')} | {a.get('refused', '-')} | {by} | "
+                       f"{'-' if applied is None else applied} | "
                        f"{a['max_error_mm'] if a.get('max_error_mm') is not None else '-'} | "
                        f"{a.get('overruns', '-')} | {', '.join(a.get('faults', [])) or '-'} | {a.get('note', '')} |")
     bus = report.get("bus_error")

@@ -4,8 +4,9 @@ processes on python-can's udp_multicast, inside a private network namespace (hal
 ``over_bus()`` (called by benchmarks/faults.py) creates the namespace and runs this module in
 it as a worker (``python -m benchmarks.faults_bus WORKDIR GROUP OPTIONS-JSON``), which prints
 one JSON object. The worker starts one sim-plant + daemon pair (``Pair``) for the fault trials
-of benchmarks/fault_trials.py, provoked one after another (injections sent on the bus by a
-link of its own, reset-fault and enable between them), then one pair per attack
+of benchmarks/fault_trials.py, provoked one after another (injections given to sim-plant on
+its stdin, the bench's own hand on the DSP: the bus's E2E refuses a second sender; reset-fault
+and enable between them), then one pair per attack
 (benchmarks/fault_attacks.py) and one quiet pair, each run the same way.
 
 Times are CLOCK_MONOTONIC, one clock for every process of the machine: the injection, the
@@ -29,7 +30,6 @@ from types import SimpleNamespace
 
 from benchmarks.fault_trials import TRIALS, Row, Trial, code_name
 from benchmarks.faults import SAFE_STATES, rows_for
-from hal.drivers import open_link
 from hal.messages import Inject, InjectKind
 from pneuservo.cli.busargs import apply_bus_arguments
 from pneuservo.cli.ctl import Client
@@ -72,9 +72,9 @@ class Pair:
         self.sock = work / f"{tag}.sock"
         self.run_log = work / f"{tag}-run.log"
         bus = ["-i", "udp_multicast", "-c", group]
-        self.dsp = subprocess.Popen(PNEUSERVO + ["sim-plant", *bus, *RT_PLANT, "--events", str(self.events), *dsp_args,
-                                     *cfg_args],
-                                    cwd=REPO, stdout=subprocess.PIPE, stderr=open(work / f"{tag}-dsp.log", "w"), text=True)
+        self.dsp = subprocess.Popen(PNEUSERVO + ["sim-plant", *bus, *RT_PLANT, "--events", str(self.events),
+                                                 "--inject-stdin", *dsp_args, *cfg_args],
+                                    cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=open(work / f"{tag}-dsp.log", "w"), text=True)
         self.run = subprocess.Popen(PNEUSERVO + ["run", *bus, "--socket", str(self.sock), *cfg_args, *run_args],
                                     cwd=REPO, stdout=subprocess.PIPE, stderr=open(self.run_log, "w"), text=True)
         self.client: Client | None = None
@@ -93,6 +93,10 @@ class Pair:
             time.sleep(0.05)
         raise RuntimeError(f"{self.tag}: the daemon was not ready within {timeout} s")
 
+    def inject(self, inj: Inject) -> None:
+        self.dsp.stdin.write(f"{InjectKind(inj.kind).name}:{inj.magnitude!r}:{inj.duration!r}:{inj.frequency!r}\n")
+        self.dsp.stdin.flush()
+
     def req(self, name: str, args: dict | None = None) -> dict:
         reply, _ = self.client.request(name, args)
         return reply
@@ -106,6 +110,9 @@ class Pair:
             self.client.sock.close()
         summaries = []
         for proc in (self.run, self.dsp):
+            if proc.stdin is not None:
+                proc.stdin.close()
+                proc.stdin = None
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
             try:
@@ -117,7 +124,7 @@ class Pair:
         return summaries[0], summaries[1]
 
 
-def _settle(pair: Pair, trial: Trial) -> None:
+def settle(pair: Pair, trial: Trial) -> None:
     """Drive enabled and in the trial's motion, whatever the last trial left."""
     for _ in range(20):
         st = pair.req("status").get("result") or {}
@@ -152,8 +159,8 @@ def _inject_time(pair: Pair, kind: InjectKind, after: float, timeout: float = 2.
     return None
 
 
-def bus_trial(pair: Pair, inj, cfg, trial: Trial) -> list[Row]:
-    _settle(pair, trial)
+def bus_trial(pair: Pair, cfg, trial: Trial) -> list[Row]:
+    settle(pair, trial)
     n0 = len(pair.req("faults")["result"]["faults"])
     verb, *args = trial.action
     mark = time.monotonic()
@@ -164,10 +171,10 @@ def bus_trial(pair: Pair, inj, cfg, trial: Trial) -> list[Row]:
             kind, magnitude, duration = args
             if kind == InjectKind.OVERPRESSURE and magnitude < 0:
                 magnitude = 1.1 * cfg.rig.overpressure
-            inj.send(Inject(kind, magnitude, duration))
+            pair.inject(Inject(kind, magnitude, duration))
         else:
             kind = InjectKind.SINE if args[1] else InjectKind.STEP
-            inj.send(Inject(kind, args[0], 0.0, args[1]))
+            pair.inject(Inject(kind, args[0], 0.0, args[1]))
         t_inj = _inject_time(pair, kind, mark)
     elif verb in ("command", "gains"):
         name, cargs = (args[0], args[1]) if verb == "command" else ("gains", {"kind": args[0], "values": args[1]})
@@ -198,7 +205,7 @@ def bus_trial(pair: Pair, inj, cfg, trial: Trial) -> list[Row]:
                                                   "gaps), + 1 period")) for c in trial.codes})
     time.sleep(trial.run)
     if trial.clear:
-        inj.send(Inject(InjectKind.CLEAR))
+        pair.inject(Inject(InjectKind.CLEAR))
     if t_inj is None:
         return [Row(int(c), code_name(c), trial.name, "bus", None, "", note="the DSP logged no injection")
                 for c in trial.codes]
@@ -215,7 +222,6 @@ def fault_trials(work: Path, group: str, cfg_args: list[str], names, log) -> lis
                               argparse.Namespace(interface="udp_multicast", channel=group, bitrate=None, serial=None))
     rows: list[Row] = []
     pair = Pair(work, group, cfg_args, ["--enable"], "faults")
-    inj = open_link(cfg.rig, role="pc")
     try:
         for trial in TRIALS:
             if names is not None and trial.name not in names:
@@ -226,12 +232,11 @@ def fault_trials(work: Path, group: str, cfg_args: list[str], names, log) -> lis
                 continue
             log(f"faults: bus: {trial.name}")
             try:
-                rows += bus_trial(pair, inj, cfg, trial)
+                rows += bus_trial(pair, cfg, trial)
             except (CommandError, OSError, KeyError) as exc:
                 rows += [Row(int(c), code_name(c), trial.name, "bus", None, "",
                              note=f"trial failed: {exc}") for c in trial.codes]
     finally:
-        inj.close()
         pair.close()
     return rows
 

@@ -19,8 +19,9 @@ import sys
 import time
 
 from hal.drivers import open_link
-from hal.messages import DspState, Inject, InjectKind, Status
+from hal.messages import DspState, Inject, Status
 from hal.rig import Rig
+from hal.sim.dsp import parse_inject
 from hal.sim.server import Pacer, set_realtime
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
 from pneuservo.config.loader import load
@@ -92,12 +93,6 @@ def slope(t: list[float], y: list[int]) -> float:
     tm, ym = sum(t) / n, sum(y) / n
     sxx = sum((a - tm) ** 2 for a in t)
     return sum((a - tm) * (b - ym) for a, b in zip(t, y)) / sxx if sxx > 0 else 0.0
-
-
-def parse_inject(text: str) -> Inject:
-    kind, _, rest = text.partition(":")
-    values = [float(v) for v in rest.split(":") if v] if rest else []
-    return Inject(InjectKind[kind.upper()], *values)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -66,6 +66,14 @@ class FaultCode(enum.IntEnum):
     OVERPRESSURE = 5  # value: the higher chamber pressure [Pa abs]
 
 
+def parse_inject(text: str) -> Inject:
+    """'KIND[:MAGNITUDE[:DURATION[:FREQUENCY]]]' (kind case-insensitive) -> Inject; raises
+    KeyError on an unknown kind, ValueError on a number that is not one."""
+    kind, _, rest = text.strip().partition(":")
+    values = [float(v) for v in rest.split(":") if v] if rest else []
+    return Inject(InjectKind[kind.upper()], *values)
+
+
 class EmulatedDSP:
     """A DSP in front of a simulated plant. Outputs: ``voltage`` [V] and ``valve``."""
 

@@ -8,21 +8,26 @@ late period is caught up by running the next ones back to back, so the sensor ra
 clock re-anchors and the skipped periods count as ``overruns``. No threads: the signal
 handler only sets the stop flag. With an ``events`` file, the DSP's events (injections, state
 changes, safe requests) go there as JSON lines with the CLOCK_MONOTONIC time of the period
-that saw them.
+that saw them. With a ``control`` file descriptor (sim-plant --inject-stdin), the bench's own
+hand on the DSP: one injection a line ('KIND[:MAGNITUDE[:DURATION[:FREQUENCY]]]'), read without
+blocking once a period and taken by the DSP directly, not over the bus (whose E2E refuses a
+second sender).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import signal
+import sys
 import time
 from typing import IO, Any, Callable
 
 from hal.link import Link
 from hal.messages import DspState, Valve
 from hal.protocol.can_codec import refusals
-from hal.sim.dsp import EmulatedDSP
+from hal.sim.dsp import EmulatedDSP, parse_inject
 
 SPIN = 150e-6  # [s] spun before each deadline; time.sleep wakes up to ~100 us late
 MAX_LAG = 500  # periods behind before the clock re-anchors instead of catching up
@@ -106,6 +111,8 @@ class Server:
         self.link = link
         self.clock = clock
         self.events = events
+        self.control: int | None = None
+        self._control_buf = b""
         self.stop = False
         self.pacer: Pacer | None = None
         self.applied_max_voltage = 0.0  # the highest voltage applied while ACTIVE
@@ -129,6 +136,8 @@ class Server:
             pacer.wait()
             for msg in link.poll():
                 dsp.on_message(msg)
+            if self.control is not None:
+                self._poll_control()
             if pacer.k % status_ticks == status_ticks - 1:
                 dsp.link_bad = link_drops(link.stats)
             for msg in dsp.tick():
@@ -145,6 +154,24 @@ class Server:
                 trips = dsp.watchdog_trips
                 self.watchdog_at = pacer.elapsed
         return self.summary(pacer.elapsed)
+
+    def _poll_control(self) -> None:
+        try:
+            data = os.read(self.control, 4096)
+        except BlockingIOError:
+            return
+        if not data:  # the bench closed it
+            self.control = None
+            return
+        lines = (self._control_buf + data).split(b"\n")
+        self._control_buf = lines.pop()
+        for line in lines:
+            if not line.strip():
+                continue
+            try:
+                self.dsp.inject(parse_inject(line.decode()))
+            except (KeyError, ValueError, UnicodeDecodeError) as exc:
+                print(f"sim-plant: injection {line[:60]!r} refused: {exc}", file=sys.stderr, flush=True)
 
     def _write_events(self, t: float) -> None:
         """The DSP's new events, at ``t`` [s, CLOCK_MONOTONIC]: when this period's messages and
@@ -171,10 +198,14 @@ class Server:
 
 
 def serve(dsp: EmulatedDSP, link: Link, duration: float | None = None,
-          events: IO[str] | None = None, watch_voltage: float = math.nan) -> dict[str, Any]:
+          events: IO[str] | None = None, watch_voltage: float = math.nan,
+          control: int | None = None) -> dict[str, Any]:
     """Run until SIGTERM/SIGINT or ``duration``; restores the previous signal handlers."""
     server = Server(dsp, link, events=events)
     server.watch_voltage = watch_voltage
+    if control is not None:
+        os.set_blocking(control, False)
+        server.control = control
     old = {s: signal.signal(s, server.request_stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         return server.run(duration)

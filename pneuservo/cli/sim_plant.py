@@ -59,6 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", type=int, metavar="PRIO", help="run under SCHED_FIFO at this priority (1-99)")
     p.add_argument("--events", metavar="FILE",
                    help="write the DSP's injections, state changes and safe requests to FILE (JSON lines)")
+    p.add_argument("--inject-stdin", action="store_true",
+                   help="take injections from stdin, one a line: KIND[:MAGNITUDE[:DURATION[:FREQUENCY]]] "
+                        "(the bench's hand on the DSP, not a bus message)")
     p.add_argument("--watch-voltage", type=float, default=math.nan, metavar="V",
                    help="count the periods the DSP applies exactly V (a bench attack's forged command)")
 
@@ -99,7 +102,8 @@ def main(args: argparse.Namespace) -> int:
         else:
             where = f"CAN {rig.can.interface}:{rig.can.channel}"
         print(f"sim-plant: serving on {where}, node {rig.can.node_id}", file=sys.stderr, flush=True)
-        summary = serve(dsp, link, args.duration, events, args.watch_voltage)
+        summary = serve(dsp, link, args.duration, events, args.watch_voltage,
+                        sys.stdin.fileno() if args.inject_stdin else None)
     finally:
         link.close()
         if events is not None:
