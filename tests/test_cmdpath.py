@@ -8,13 +8,19 @@ counted in `ctl status` (service.connections), which the fault report reads.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import socket
 import subprocess
+import tempfile
+import threading
 import time
+from pathlib import Path
 
 import pytest
 
 from conftest import PNEUSERVO
+from pneuservo.daemon import peer
 from test_service import Daemon
 
 
@@ -135,3 +141,126 @@ def test_a_flood_of_requests_does_not_delay_a_stop(daemon):
     finally:
         for s in socks:
             s.close()
+
+
+# --- who is at either end: the socket's directory, squatters, SO_PEERCRED -----------------------
+
+NOBODY = 65534
+
+
+def as_nobody(fn, *args, gid: int = NOBODY) -> str:
+    """Run fn(*args) in a forked child as uid 65534, group gid, no other groups; what it returns."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.close(r)
+            os.setgroups([])
+            os.setgid(gid)
+            os.setuid(NOBODY)
+            os.write(w, str(fn(*args)).encode())
+        finally:
+            os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        out = f.read().decode()
+    os.waitpid(pid, 0)
+    return out
+
+
+def squat(path: Path, ready: Path) -> str:
+    """A fake daemon: answers every line 'ok' and reports what it was sent."""
+    srv = socket.socket(socket.AF_UNIX)
+    srv.bind(str(path))
+    srv.listen(4)
+    ready.touch()
+    srv.settimeout(15)
+    got = b""
+    try:
+        conn, _ = srv.accept()
+        conn.settimeout(3)
+        try:
+            got = conn.recv(4096)
+            conn.sendall(b'{"id": 1, "ok": true, "result": {"state": "disabled"}}\n')
+        except OSError:
+            pass
+    except OSError:
+        pass
+    return repr(got)
+
+
+def sticky_dir() -> Path:
+    d = Path(tempfile.mkdtemp(prefix="pneuservo-sticky-", dir="/tmp"))
+    os.chmod(d, 0o1777)  # like /tmp: anyone may create, only the owner may remove
+    return d
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to run a second uid")
+def test_a_squatted_socket_gets_no_command_and_the_root_daemon_takes_its_path_back():
+    d = sticky_dir()
+    path, ready = d / "pneuservo.sock", d / "ready"
+    result: dict = {}
+    t = threading.Thread(target=lambda: result.setdefault("sent", as_nobody(squat, path, ready)))
+    t.start()
+    deadline = time.monotonic() + 10
+    while not ready.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    res = subprocess.run([*PNEUSERVO, "ctl", "--socket", str(path), "disable"], capture_output=True, text=True,
+                         timeout=30)
+    t.join(20)
+    assert res.returncode != 0 and "ok" not in res.stdout
+    assert f"served by uid {NOBODY}" in res.stderr and "refusing to send" in res.stderr and \
+        res.stderr.count("\n") == 1, res.stderr
+    assert result["sent"] == "b''"  # the squatter was sent nothing
+    assert path.stat().st_uid == NOBODY  # its file is still there: now the root daemon starts anyway
+    daemon = Daemon(socket=str(path))
+    try:
+        assert path.stat().st_uid == 0
+        res = subprocess.run([*PNEUSERVO, "ctl", "--socket", str(path), "disable"], capture_output=True,
+                             text=True, timeout=30)
+        assert res.returncode == 0, res.stderr
+    finally:
+        logs = daemon.stop()
+        shutil.rmtree(d, ignore_errors=True)
+    squatted = [json.loads(line) for line in logs.splitlines() if '"socket_squatted"' in line]
+    assert squatted and squatted[0]["level"] == "warning" and f"uid {NOBODY}" in squatted[0]["detail"]
+
+
+def test_the_daemon_refuses_a_directory_anyone_may_replace_its_socket_in(tmp_path):
+    open_dir = tmp_path / "open"
+    open_dir.mkdir()
+    os.chmod(open_dir, 0o777)  # world-writable, not sticky
+    res = subprocess.run([*PNEUSERVO, "run", "--socket", str(open_dir / "s.sock"), "--duration", "1"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0
+    assert f"{open_dir} is writable by others (mode 0777) without the sticky bit" in res.stderr
+    assert not (open_dir / "s.sock").exists()
+    assert peer.dir_problem(open_dir) != ""
+    os.chmod(open_dir, 0o1777)
+    assert peer.dir_problem(open_dir) == ""  # sticky and ours: like /tmp
+    link = tmp_path / "link"
+    link.symlink_to(open_dir)
+    assert "symbolic link" in peer.dir_problem(link)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to run a second uid")
+def test_the_server_checks_each_peers_credentials_against_the_group():
+    """A socket made world-accessible by mistake (mode 0666) still serves only the group."""
+    from test_service import GID, probe_as
+
+    d = Daemon(mode=0o666)  # group nogroup (GID), as the module's other daemons
+    try:
+        def status_as_nobody() -> str:
+            s = socket.socket(socket.AF_UNIX)
+            s.settimeout(10)
+            s.connect(str(d.sock))
+            s.sendall(b'{"id": 1, "cmd": "status"}\n')
+            return s.makefile("rb").readline().decode()
+
+        refused = json.loads(as_nobody(status_as_nobody, gid=1))  # uid nobody, group daemon
+        assert refused == {"id": None, "ok": False, "error": f"uid {NOBODY} is not in the daemon's group nogroup: "
+                                                               "refused"}
+        assert probe_as(1, [GID], d.sock) == "True"  # a supplementary member (SO_PEERGROUPS)
+        assert d.status()["service"]["connections"]["peer_refused"] == 1
+    finally:
+        d.stop()

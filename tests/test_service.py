@@ -51,6 +51,7 @@ class Daemon:
         self.dir = Path(tempfile.mkdtemp(prefix="pneuservo-test-", dir="/tmp"))
         os.chmod(self.dir, 0o711)
         self.sock, self.config, self.records = self.dir / "d.sock", self.dir / "d.yaml", self.dir / "rec"
+        self.sock = Path(str(daemon.pop("socket", self.sock)))
         write_config(self.config, self.sock, self.records, sections, **daemon)
         self.proc = subprocess.Popen([*PNEUSERVO, "run", "--config", str(self.config), "--duration", "120"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

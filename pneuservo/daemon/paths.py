@@ -22,6 +22,7 @@ import os
 import socket
 from pathlib import Path
 
+from pneuservo.daemon import peer
 from pneuservo.errors import CommandError
 
 NAME = "pneuservo.sock"
@@ -41,10 +42,11 @@ def candidates(dcfg) -> list[Path]:
 
 
 def server_path(dcfg) -> Path:
-    """The socket the daemon binds: the first candidate whose directory it may write."""
+    """The socket the daemon binds: the first candidate whose directory it may write and is
+    safe (pneuservo.daemon.peer.dir_problem: no one else may replace a file in it)."""
     paths = candidates(dcfg)
     for p in paths:
-        if p.parent.is_dir() and os.access(p.parent, os.W_OK | os.X_OK):
+        if p.parent.is_dir() and os.access(p.parent, os.W_OK | os.X_OK) and not peer.dir_problem(p.parent):
             return p
     return paths[-1]  # binding it fails with a message naming it
 
@@ -91,8 +93,34 @@ def connect(paths: list[Path], timeout: float) -> tuple[socket.socket, Path]:
             sock.close()
             tried.append(f"{p} ({_why(exc)})")
             continue
+        why = peer.server_problem(sock)  # before anything is sent: a squatter gets nothing
+        if why:
+            sock.close()
+            tried.append(f"{p} ({why})")
+            continue
         return sock, p
     raise CommandError("no daemon answers: tried " + ", ".join(tried))
+
+
+def _open_lock(path: Path) -> int:
+    """The lock file, opened without following a link, in a safe directory, and ours: another
+    user's file there is removed where we may (as peer.claim does for the socket)."""
+    why = peer.dir_problem(path.parent)
+    if why:
+        raise CommandError(f"refusing to put the lock file in {path.parent}: {why}")
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o600)
+        except OSError as exc:
+            raise CommandError(f"cannot create the lock file {path}: {exc.strerror or exc}") from None
+        owner = peer.squatter(path, os.fstat(fd))
+        if not owner:
+            return fd
+        os.close(fd)
+        if not peer.may_remove(path):
+            break
+        path.unlink(missing_ok=True)
+    raise CommandError(f"{owner}: remove it, or give this daemon its own --socket")
 
 
 def hold_lock(sock: Path) -> int:
@@ -100,10 +128,7 @@ def hold_lock(sock: Path) -> int:
     exit); CommandError if another daemon holds it. Taken before the rig is opened, so that a
     second daemon never touches a rig the first one drives."""
     path = lock_path(sock)
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
-    except OSError as exc:
-        raise CommandError(f"cannot create the lock file {path}: {exc.strerror or exc}") from None
+    fd = _open_lock(path)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

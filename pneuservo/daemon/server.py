@@ -21,13 +21,12 @@ import os
 import selectors
 import signal
 import socket
-import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from pneuservo.config.typed import Invalid, spec
-from pneuservo.daemon import paths
+from pneuservo.daemon import paths, peer
 from pneuservo.daemon.ipc import ServiceError
 
 OUT_LIMIT = 1 << 20  # bytes of replies a client may leave unread before it is dropped
@@ -70,28 +69,14 @@ class DaemonConfig:
         return paths.server_path(self) if server else paths.client_path(self)
 
 
-def bind_socket(dcfg: DaemonConfig) -> tuple[socket.socket, Path]:
+def bind_socket(dcfg: DaemonConfig, warn=lambda message: None) -> tuple[socket.socket, Path]:
     """The listening socket with the configured mode and group; ServiceError if it cannot be
-    created or another daemon is already listening on it."""
+    created, its directory is not safe, or another daemon is already listening on it
+    (pneuservo.daemon.peer.claim; ``warn`` hears of a squatted socket it removed)."""
     path = dcfg.socket_path(server=True)
-    try:
-        st = path.lstat()
-    except FileNotFoundError:
-        st = None
-    if st is not None:
-        if not stat.S_ISSOCK(st.st_mode):
-            raise ServiceError(f"{path} exists and is not a socket: refusing to replace it")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        try:
-            probe.connect(str(path))
-        except (ConnectionRefusedError, FileNotFoundError):
-            path.unlink(missing_ok=True)  # stale: nobody is listening
-        except PermissionError:
-            raise ServiceError(f"{path} exists and is not ours to replace") from None
-        else:
-            raise ServiceError(f"another daemon is listening on {path}")
-        finally:
-            probe.close()
+    why = peer.claim(path, warn)
+    if why:
+        raise ServiceError(why)
     gid = -1
     if dcfg.group:
         try:
@@ -230,6 +215,7 @@ class SocketServer:
 
     def listen(self, sock: socket.socket, path: Path) -> None:
         self.listener, self.path, self._ino = sock, path, os.stat(path).st_ino
+        self.gid = peer.group_id(self.dcfg.group)  # bind_socket has checked that it exists
         self.sel.register(sock, selectors.EVENT_READ, "listen")
 
     def serve(self, timeout: float, loop_fds: list[int]) -> None:
@@ -320,8 +306,15 @@ class SocketServer:
             self.read(c)  # a local stop sends at once: its line is usually here already
 
     def admit(self, sock: socket.socket) -> bool:
-        """Whether this peer may talk to us at all (server side of SO_PEERCRED)."""
-        return True
+        """Whether this peer may talk to us at all: root, us, or the socket's group (SO_PEERCRED)."""
+        ok, why = peer.peer_allowed(sock, self.gid)
+        if not ok:
+            self.counters["peer_refused"] += 1
+            try:
+                sock.send(error_line(why))
+            except OSError:
+                pass
+        return ok
 
     def reserved_open(self) -> int:
         return sum(1 for c in self.clients.values() if c.stop_only)

@@ -416,7 +416,7 @@ def main(end: ServiceEnd, cfg: Config, config_path: str | None = None, overrides
     log = logs.get_logger("service")
     try:
         service = Service(end, cfg, config_path, overrides, record)
-        service.listen(*bind_socket(cfg.daemon))
+        service.listen(*bind_socket(cfg.daemon, lambda msg: log.warning("socket_squatted", detail=msg)))
         service.write_token()
     except ServiceError as exc:
         log.error("service_failed", error=str(exc))
