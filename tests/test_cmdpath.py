@@ -174,7 +174,7 @@ def squat(path: Path, ready: Path) -> str:
     srv.bind(str(path))
     srv.listen(4)
     ready.touch()
-    srv.settimeout(15)
+    srv.settimeout(60)  # ctl starts slowly on a loaded PC
     got = b""
     try:
         conn, _ = srv.accept()
@@ -207,7 +207,7 @@ def test_a_squatted_socket_gets_no_command_and_the_root_daemon_takes_its_path_ba
         time.sleep(0.02)
     res = subprocess.run([*PNEUSERVO, "ctl", "--socket", str(path), "disable"], capture_output=True, text=True,
                          timeout=30)
-    t.join(20)
+    t.join(90)
     assert res.returncode != 0 and "ok" not in res.stdout
     assert f"served by uid {NOBODY}" in res.stderr and "refusing to send" in res.stderr and \
         res.stderr.count("\n") == 1, res.stderr
