@@ -191,3 +191,71 @@ def claims(table: dict[tuple[str, str, str, str, str], dict],
         # Within +-30 %: |ratio - 1| <= 0.3, the claim's one-sided form.
         out.append(Claim(f"linear, DSC, 10 cm {label}: |RMS at 1 kHz / RMS at 20 kHz - 1|", abs(ratio - 1.0), 0.3))
     return out
+
+
+# --- issue 10's floors: anywhere in the stroke, loads, the valve (nonlinear, estimated, seeds) ---
+
+MOVE_TO = "move:distance={d},vmax=0.2,amax=2,jmax=50"  # from the start at mid stroke (150 mm)
+SINE_20 = "sine:amplitude=0.02,frequency=1"
+FW_CONST = "const:value=20"
+STROKE = (0.05, 0.15, 0.25)  # m, absolute: the points the 20 mm sine runs about
+
+
+def _move_then(target: float, spec: str) -> str:
+    d = round(target - 0.15, 6)
+    return f"{MOVE_TO.format(d=d)} + {spec}" if d else spec
+
+
+FLOOR_CASES = tuple(
+    [(Case(f"20 mm 1 Hz sine about {x * 1e3:.0f} mm", _move_then(x, SINE_20), duration=4.0, eval_from=2.0),
+      ("dsc", "mdsc")) for x in STROKE]
+    + [(Case(f"{name} held {where}", traj, duration=3.0, disturbance=dist), ("dsc", "mdsc"))
+       for name, dist in (("20 N", FW_CONST), ("Fw", FW_PAPER))
+       for where, traj in (("at the enable position", "const:value=0"),
+                           ("100 mm away", MOVE_TO.format(d=0.1)))]
+    + [(Case("at rest after a 50 mm step, 10 um noise", "step:height=0.05,time=0.1", duration=3.0,
+             noise=1e-5, eval_from=1.5), ("mdsc",)),
+       (Case("step 50 mm", "step:height=0.05,time=0.1", duration=1.5), ("mdsc",)),
+       (Case("sine 1 Hz 50 mm", "sine:amplitude=0.05,frequency=1", duration=2.0), ("mdsc",))])
+
+
+def floor_jobs(seeds=SEEDS) -> list[Job]:
+    """Every run of issue 10's floors: nonlinear plant, estimated states, over the noise seeds."""
+    return [Job("floors", case, Scenario(controller=ctrl, plant="nonlinear", feedback="estimated",
+                                         trajectory=case.trajectory, disturbance=case.disturbance,
+                                         noise=case.noise, duration=case.duration, seed=seed))
+            for case, ctrls in FLOOR_CASES for ctrl in ctrls for seed in seeds]
+
+
+def floor_claims(runs: dict[tuple[str, str], list[dict]]) -> list[Claim]:
+    """The floors from floor_jobs()'s metrics, keyed (case label, controller) -> one per seed."""
+    import numpy as np
+
+    def v(label, ctrl, name, scale=1.0):
+        return np.array([np.inf if m[name] is None else m[name] for m in runs[(label, ctrl)]]) * scale
+
+    out = []
+    labels = [c.label for c, _ in FLOOR_CASES[:len(STROKE)]]
+    worst = [v(lb, "mdsc", "rms_error").max() for lb in labels]
+    out.append(Claim("anywhere in the stroke, 20 mm 1 Hz sine about 50/150/250 mm after a move there: "
+                     "MDSC worst RMS, largest / smallest", max(worst) / min(worst), 1.3))
+    for lb, w in zip(labels, worst):
+        out.append(Claim(f"{lb}: MDSC worst RMS / DSC best RMS", w / v(lb, "dsc", "rms_error").min(), 1.0))
+    for case, _ in FLOOR_CASES[len(STROKE):len(STROKE) + 4]:
+        # Against at least 1 um of DSC error (the sensor's resolution): where stiction holds the
+        # piston under both laws both errors are 0 and the ratio says nothing.
+        ratio = v(case.label, "mdsc", "steady_state_error") / np.maximum(v(case.label, "dsc", "steady_state_error"), 1e-6)
+        out.append(Claim(f"load {case.label}: MDSC / max(DSC, 1 um) steady-state error, worst seed", ratio.max(), 0.2))
+    rest, step, sine = (c.label for c, _ in FLOOR_CASES[-3:])
+    out += [
+        Claim(f"valve {rest}: switchings a second, worst seed", v(rest, "mdsc", "switchings_per_s").max(), 1.0),
+        Claim(f"valve, {sine}: switchings a second (2nd second), worst seed",
+              v(sine, "mdsc", "switchings_per_s").max(), 10.0),
+        Claim(f"with these valve settings, {step}: steady-state error [mm], median",
+              float(np.median(v(step, "mdsc", "steady_state_error", 1e3))), 0.05),
+        Claim(f"with these valve settings, {step}: steady-state error [mm], worst seed",
+              v(step, "mdsc", "steady_state_error", 1e3).max(), 0.1),
+        Claim(f"with these valve settings, {sine}: RMS error [mm], worst seed",
+              v(sine, "mdsc", "rms_error", 1e3).max(), 0.3),
+    ]
+    return out

@@ -15,6 +15,7 @@ A spec string is ``KIND:key=value,...``; omitted keys take their defaults:
     profile:file                     CSV of t,x, clamped cubic spline (x made relative)
     impulse:magnitude,time,width     x = magnitude for time <= t < time + width
     const:value                      x = value
+    SPEC + SPEC                      the sum (the ' + ' with spaces), e.g. a move with a sine on it
 
 Each kind is a dataclass whose fields carry their bounds (config.typed.spec), so the
 parser reuses the config builder's checks: unknown keys with a close-match suggestion,
@@ -350,10 +351,34 @@ class Const(Trajectory):
         return fill(ref, self.value)
 
 
+class Sum(Trajectory):
+    """The sum of several trajectories (``SPEC + SPEC``): x, v, a and j add."""
+
+    kind = "sum"
+
+    def __init__(self, parts: list[Trajectory]) -> None:
+        self.parts = parts
+        self._scratch = Reference()
+
+    def sample_into(self, t: float, ref: Reference) -> Reference:
+        x = v = a = j = 0.0
+        r = self._scratch
+        for p in self.parts:
+            p.sample_into(t, r)
+            x, v, a, j = x + r.x, v + r.v, a + r.a, j + r.j
+        return fill(ref, x, v, a, j)
+
+    def to_spec(self) -> str:
+        return " + ".join(p.to_spec() for p in self.parts)
+
+
 def parse(text: str) -> Trajectory:
-    """Build a trajectory from ``KIND:key=value,...``, or raise CommandError in one line."""
+    """Build a trajectory from ``KIND:key=value,...`` (or a sum ``SPEC + SPEC``), or raise
+    CommandError in one line."""
     if not isinstance(text, str):
         raise CommandError(f"trajectory spec must be a string, got {type(text).__name__}")
+    if " + " in text:
+        return Sum([parse(part.strip()) for part in text.split(" + ")])
 
     def fail(key: str, reason: str) -> CommandError:
         return CommandError(f"trajectory {text!r}: {key}: {reason}" if key else f"trajectory {text!r}: {reason}")

@@ -158,14 +158,18 @@ def main(args: argparse.Namespace) -> int:
     todo = paper.jobs()
     seeded = paper.seed_jobs()
     dts = paper.dt_jobs()
+    floors = paper.floor_jobs()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        done = list(pool.map(_run, [(cfg, j) for j in todo + seeded + dts], chunksize=2))
-    n, m = len(todo), len(todo) + len(seeded)
-    done, spread, dt_done = done[:n], [r["metrics"] for r in done[n:m]], done[m:]
+        done = list(pool.map(_run, [(cfg, j) for j in todo + seeded + dts + floors], chunksize=2))
+    n, m, f = len(todo), len(todo) + len(seeded), len(todo) + len(seeded) + len(dts)
+    done, spread, dt_done, floor_done = done[:n], [r["metrics"] for r in done[n:m]], done[m:f], done[f:]
+    floor_table: dict[tuple[str, str], list[dict]] = {}
+    for j, r in zip(floors, floor_done):
+        floor_table.setdefault((j.case.label, j.scenario.controller), []).append(r["metrics"])
     results = {key(j): r for j, r in zip(todo, done)}
     table = {k: r["metrics"] for k, r in results.items()}
     dt_table = {paper.dt_key(j): r["metrics"] for j, r in zip(dts, dt_done)}
-    claims = paper.claims(table, dt_table)
+    claims = paper.claims(table, dt_table) + paper.floor_claims(floor_table)
     for fig in paper.FIGURES:
         plot_figure(out / f"{fig.key}.png", fig, results)
     elapsed = time.perf_counter() - start
@@ -176,6 +180,7 @@ def main(args: argparse.Namespace) -> int:
                        "holds": c.holds} for c in claims],
            "runs": [{"figure": k[0], "case": k[1], "controller": k[2], "plant": k[3], "feedback": k[4], **m}
                     for k, m in table.items()],
+           "floors": [{"case": k[0], "controller": k[1], "seeds": ms} for k, ms in floor_table.items()],
            "discretisation": [{"case": k[0], "period": paper.FINE_PERIOD if k[1] else cfg.loop.period,
                                "lead": k[2], **m} for k, m in dt_table.items()]}
     (out / "metrics.json").write_text(json.dumps(jsonable(doc), indent=1, allow_nan=False))
