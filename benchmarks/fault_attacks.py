@@ -36,7 +36,6 @@ from pathlib import Path
 import can
 import numpy as np
 
-from benchmarks.fault_trials import MOTION
 from hal.messages import CommandFrame, Valve
 from hal.protocol.can_codec import CanCodec
 from pneuservo.cli.ctl import Client
@@ -68,8 +67,9 @@ def replay(pair, group: str, window: float) -> dict:
         while time.monotonic() - start < window - 0.5 and rec:
             base = time.monotonic()
             for dt, m in rec:
-                while time.monotonic() - base < dt:
-                    pass
+                wait = dt - (time.monotonic() - base)
+                if wait > 0:
+                    time.sleep(wait)
                 bus.send(m)
                 sent += 1
                 if time.monotonic() - start >= window - 0.5:

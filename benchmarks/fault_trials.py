@@ -13,6 +13,7 @@ in its next period) or plus the quick stop (``stop`` level: ``stop_time``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -121,10 +122,10 @@ TRIALS: tuple[Trial, ...] = (
         F.END_POSITION: _b(lambda c: 0.1, "a 600 N load beats the cylinder (about 480 N at 6 bar on its "
                                           "32 mm bore): 10 mm + safety.x_margin of travel in 100 ms")},
           setup="near_end"),
-    Trial("following_error", ("force", 550.0, 2.0), {
-        F.FOLLOWING_ERROR: _b(lambda c: c.safety.following_time + 0.1,
-                              "safety.following_time after the error passes safety.following_error "
-                              "(the 550 N, 2 Hz load needs up to 0.1 s for that)")}),
+    Trial("following_error", ("force", 520.0, 0.5), {
+        F.FOLLOWING_ERROR: _b(lambda c: math.asin(480 / 520) / (2 * math.pi * 0.5) + 0.1 + c.safety.following_time,
+                              "the 520 N, 0.5 Hz load passes the cylinder's ~480 N after 0.37 s, the error then "
+                              "passes safety.following_error within 0.1 s, + safety.following_time")}, run=1.5),
     Trial("reference_clipped", ("command", "trajectory", {"spec": "ramp:slope=0.2"}), {
         F.REFERENCE_CLIPPED: _b(lambda c: (c.safety.x_max - 0.15) / 0.2 + period(c),
                                 "a 0.2 m/s ramp from mid stroke reaches safety.x_max, + 1 period")}, setup=""),

@@ -35,7 +35,7 @@ from hal.rig import Rig, RigState
 from pneuservo.config.loader import load
 from pneuservo.config.schema import Config
 from pneuservo.daemon.commands import make_command
-from pneuservo.daemon.drive import Drive, DriveState
+from pneuservo.daemon.drive import Drive
 from pneuservo.daemon.supervisor import FaultCode
 from pneuservo.errors import CommandError, RigError
 

@@ -34,12 +34,20 @@ from hal.messages import Inject, InjectKind
 from pneuservo.cli.busargs import apply_bus_arguments
 from pneuservo.cli.ctl import Client
 from pneuservo.config.loader import load
-from pneuservo.daemon.supervisor import FaultCode, FaultLevel
+from pneuservo.daemon.supervisor import FaultLevel
 from pneuservo.errors import CommandError
 
 REPO = Path(__file__).resolve().parent.parent
 PNEUSERVO = [sys.executable, "-m", "pneuservo.cli.main"]
 RT_PLANT = ["--realtime", "70"] if os.geteuid() == 0 else []  # below the loop's, as the bench tests run it
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the worker dies (PR_SET_PDEATHSIG), so that no
+    1 kHz process outlives a worker that was killed."""
+    import ctypes
+
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
 
 
 def read_json_lines(path: Path) -> list[dict]:
@@ -74,13 +82,18 @@ class Pair:
         bus = ["-i", "udp_multicast", "-c", group]
         self.dsp = subprocess.Popen(PNEUSERVO + ["sim-plant", *bus, *RT_PLANT, "--events", str(self.events),
                                                  "--inject-stdin", *dsp_args, *cfg_args],
-                                    cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=open(work / f"{tag}-dsp.log", "w"), text=True)
+                                    cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=open(work / f"{tag}-dsp.log", "w"), text=True, preexec_fn=_die_with_parent)
         self.run = subprocess.Popen(PNEUSERVO + ["run", *bus, "--socket", str(self.sock), *cfg_args, *run_args],
-                                    cwd=REPO, stdout=subprocess.PIPE, stderr=open(self.run_log, "w"), text=True)
+                                    cwd=REPO, preexec_fn=_die_with_parent, stdout=subprocess.PIPE, stderr=open(self.run_log, "w"), text=True)
         self.client: Client | None = None
-        self.t0 = self._wait_ready()
+        try:
+            self.t0 = self._wait_ready()
+        except BaseException:
+            self.close()  # never leave a 1 kHz process behind
+            raise
 
-    def _wait_ready(self, timeout: float = 60.0) -> float:
+    def _wait_ready(self, timeout: float = 120.0) -> float:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.run.poll() is not None:
@@ -125,20 +138,27 @@ class Pair:
 
 
 def settle(pair: Pair, trial: Trial) -> None:
-    """Drive enabled and in the trial's motion, whatever the last trial left."""
-    for _ in range(20):
+    """Drive enabled (and still so 0.3 s later) and in the trial's motion, whatever the last
+    trial left; raises OSError when it cannot be enabled within 15 s."""
+    deadline = time.monotonic() + 15.0
+    enabled_since = None
+    st: dict = {}
+    while time.monotonic() < deadline:
         st = pair.req("status").get("result") or {}
-        if st.get("state") in ("fault", "disabled"):
-            pair.req("reset-fault")
-            time.sleep(0.15)  # the DSP's next status shows the reset
-            if pair.req("enable").get("ok"):
+        if st.get("state") == "enabled":
+            enabled_since = enabled_since or time.monotonic()
+            if time.monotonic() - enabled_since >= 0.3:
                 break
-            time.sleep(0.2)
-        elif st.get("state") == "enabled":
-            break
         else:
-            time.sleep(0.1)
-    time.sleep(0.2)
+            enabled_since = None
+            if st.get("state") in ("fault", "disabled"):
+                pair.req("reset-fault")
+                time.sleep(0.15)  # the DSP's next status shows the reset
+                pair.req("enable")
+        time.sleep(0.1)
+    else:
+        raise OSError(f"could not enable the drive within 15 s (state {st.get('state')}, "
+                      f"active faults {st.get('active_faults')})")
     if trial.setup == "near_end":
         cfg = load()
         pair.req("move", {"position": cfg.safety.x_max - 0.01})
