@@ -27,12 +27,14 @@ class E2EConfig:
     window: int = spec(1000, ge=1, le=1_000_000,
                        doc="a frame's counter may be at most this far ahead of the last one (frames lost in a stall)")
     max_age: float = spec(0.1, gt=0, le=10, unit="s", doc="refuse frames older than this by the sender's clock")
-    resync_time: float = spec(0.05, gt=0, le=10, unit="s",
-                              doc="without an accepted frame this long, the stream restarts (a sender reboot)")
+    resync_time: float = spec(0.5, gt=0, le=10, unit="s",
+                              doc="without an accepted frame this long, the stream restarts (a sender restart)")
     resync_frames: int = spec(1, ge=1, le=100, doc="consecutive frames that (re)start a stream")
     key_file: str = spec("", doc="shared MAC key (hex, 16..64 bytes) on both sides; empty = CRC only; "
                                  "refused if others may read it")
-    max_rx_frames: int = spec(64, ge=4, le=4096, doc="bus frames read per cycle at most: a flood costs this, not more")
+    max_rx_frames: int = spec(16, ge=4, le=4096,
+                              doc="bus frames read per cycle at most: a flood costs this many reads per cycle, "
+                                  "and what it leaves the kernel drops (counted as lost sensor frames)")
     fault_time: float = spec(0.05, gt=0, le=10, unit="s",
                              doc="bus errors, or refused frames while sensor frames go missing, this long are a "
                                  "fault (209 BUS_ERROR, 210 E2E_REFUSED)")

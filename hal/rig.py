@@ -157,6 +157,28 @@ class Rig(Closeable):
         if not self._closed:
             self.safe()
 
+    def flush(self, limit: int = 100_000) -> int:
+        """Discard what waited on the link (a backlog from start-up), and restart the streams: the
+        loop calls this just before its first cycle. Returns the messages discarded."""
+        self._require_open()
+        n, max_rx = 0, self.link.max_rx
+        self.link.max_rx = limit
+        try:
+            while n < limit and (got := self.link.poll(max_msgs=limit)):
+                n += len(got)
+        finally:
+            self.link.max_rx = max_rx
+        reset = getattr(self.link.codec, "reset_counters", None)
+        if reset is not None:
+            reset()
+        self._last_seq = -1
+        self._lost_pending = 0
+        now = self.clock()
+        self._t_frame = max(self._t_frame, now - self.cfg.sensor_timeout / 2)
+        self._trouble = self.link.trouble()
+        self._reset_trouble(now)
+        return n
+
     def reset_fault(self) -> None:
         """Ask the DSP to leave a latched FAULT (it then waits in SAFE)."""
         self._require_open()

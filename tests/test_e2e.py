@@ -93,7 +93,7 @@ def test_resync_needs_consecutive_frames_with_advancing_time() -> None:
     assert [f.check(c, c * 1000, 0.0) for c in (7, 9, 10)] == [UNSYNCED] * 3
     assert f.check(11, 11_000, 0.0) == 0 and f.resynced and f.syncs == 1
     # after resync_time without an accepted frame, a new stream: again three in a row
-    assert [f.check(c, 500_000 + c * 1000, 0.06) for c in (1, 2, 3)] == [UNSYNCED, UNSYNCED, 0]
+    assert [f.check(c, 500_000 + c * 1000, 0.6) for c in (1, 2, 3)] == [UNSYNCED, UNSYNCED, 0]
     assert f.syncs == 2
 
 

@@ -42,7 +42,9 @@ def test_can_pair_both_directions(can_cfg: CanConfig) -> None:
         for k in range(100):
             dsp.send(sensor(k))
         dsp.send(Heartbeat(1, DspState.ACTIVE, 2.5))
-        got = pc.poll(max_msgs=64) + pc.poll(max_msgs=64)
+        got = []
+        for _ in range(20):  # a poll reads at most max_rx (16) frames
+            got += pc.poll(max_msgs=64)
         assert [m.seq for m in got[:100]] == list(range(100))
         assert got[100] == Heartbeat(1, DspState.ACTIVE, 2.5)
         pc.send(CommandFrame(0, 4.5, Valve.A))

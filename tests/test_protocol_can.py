@@ -239,11 +239,11 @@ def test_frames_too_far_ahead_or_too_old_are_refused() -> None:
     assert pc.decode(*dsp.encode(SensorFrame(0, 0.1, 2e5, 2e5))) is not None
     ts = int(clock.t * 1e6)
     sensor = 62000 << 103 | 1600 << 122 | 1600 << 135  # x = 0.1 m, 2e5 Pa
-    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 65, ts)) is None  # beyond the window
-    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 64, ts - 100_001)) is None  # 0.1 s old
+    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 1001, ts)) is None  # beyond the window
+    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 1000, ts - 100_001)) is None  # 0.1 s old
     assert (pc.stats["gap"], pc.stats["stale"]) == (1, 1)
-    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 64, ts - 90_000)) is not None
-    assert pc.stats["lost"] == 63
+    assert pc.decode(*craft(dsp, "SensorFrame", sensor, dsp.tx_counter + 1000, ts - 90_000)) is not None
+    assert pc.stats["lost"] == 999
 
 
 def test_a_restarted_sender_is_taken_after_resync_time() -> None:
@@ -253,7 +253,7 @@ def test_a_restarted_sender_is_taken_after_resync_time() -> None:
     dsp2 = CanCodec(0x100, 1, "dsp", clock=clock)  # a new session: a new random counter
     clock.t += 0.01
     assert pc.decode(*dsp2.encode(SensorFrame(0, 0.1, 2e5, 2e5))) is None  # refused while the old stream lives
-    clock.t += 0.05  # rig.e2e.resync_time without an accepted frame
+    clock.t += 0.5  # rig.e2e.resync_time without an accepted frame
     assert pc.decode(*dsp2.encode(SensorFrame(1, 0.1, 2e5, 2e5))) is not None
     assert pc.stats["resync"] == 2 and pc.fresh["dsp"].syncs == 2
 

@@ -51,6 +51,7 @@ class CanLink(Link):
                 raise RigError(f"rig.can.log_file: cannot record to {cfg.log_file!r}: {exc}") from exc
         self.channel = cfg.channel
         self._tx_ids = frozenset(e.arb_id for e in codec.entries.values()) - frozenset(codec.rx_ids())
+        self._recent: dict[bytes, None] = {}  # CRCs of the frames sent lately: what an echo must match
         super().__init__(codec, role)
         self.max_rx = e2e.max_rx_frames
         self._link_stats["echo"] = 0
@@ -66,6 +67,10 @@ class CanLink(Link):
             self._bus.send(msg, timeout=0)
         except can.CanError as exc:
             raise OSError(str(exc)) from exc
+        recent = self._recent
+        recent[unit[1][:4]] = None
+        if len(recent) > 256:
+            del recent[next(iter(recent))]
         if self._logger is not None:
             msg.timestamp = time.time()
             msg.is_rx = False
@@ -85,7 +90,10 @@ class CanLink(Link):
             return None
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.arbitration_id not in self._rx_ids:
             if msg.arbitration_id in self._tx_ids and not msg.is_extended_id:
-                self._link_stats["echo"] += 1  # udp_multicast loops our own frames back: expected
+                if self._recent.pop(bytes(msg.data[:4]), 1) is None:
+                    self._link_stats["echo"] += 1  # udp_multicast loops our own frames back: expected
+                else:  # our ID, not our frame: someone else sends as us
+                    self.codec.stats["wrong_direction"] += 1
             else:
                 self.codec.stats["unknown_id"] += 1  # a foreign frame got this far: count it
             return SKIP

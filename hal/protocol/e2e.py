@@ -104,7 +104,7 @@ class Freshness:
     __slots__ = ("window", "max_age_us", "resync_time", "resync_frames", "drift", "last", "last_ts",
                  "base", "t_accept", "cand", "cand_ts", "cand_n", "cand_base", "resynced", "syncs")
 
-    def __init__(self, window: int = 64, max_age: float = 0.1, resync_time: float = 0.05,
+    def __init__(self, window: int = 1000, max_age: float = 0.1, resync_time: float = 0.5,
                  resync_frames: int = 1, drift: float = 2e-4) -> None:
         if not 1 <= window < HALF32:
             raise ValueError(f"window must be in 1..2**31-1, got {window}")

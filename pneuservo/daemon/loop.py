@@ -133,6 +133,8 @@ class Loop:
         figures, enabled = self.figures.cycle, DriveState.ENABLED
         n = 0
         gc_due = False
+        if self.cfg.rig.backend != "sim":
+            rig.flush()  # what queued on the bus while the service started: old, and not a loss
         timer.start()
         while not flags.stop:
             timer.wait()

@@ -113,3 +113,10 @@ def _recording(f: dict) -> str:
         return "  recording: none"
     created = f" (created {rec['created']})" if rec.get("created") else ""
     return f"  recording: {rec['path']}{created}"
+
+
+@line
+def _bus(f: dict) -> str | None:
+    refused = (f.get("rig") or {}).get("refused") or {}
+    parts = [f"{k} {v}" for k, v in refused.items() if v]
+    return f"  bus frames refused: {', '.join(parts)}" if parts else None
