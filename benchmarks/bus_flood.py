@@ -7,7 +7,8 @@ network namespace of its own, back to back: quiet; under a flood of random 32-by
 the protocol's IDs (hal.bench.attack flood, ``--rate`` per second, all failing their CRC) with
 the default drain bound (rig.e2e.max_rx_frames 16 per cycle); and the same flood with the bound
 at 64 and lifted to 4096. Each run's read phase (Rig.read: drain, decode, E2E checks) is the loop's own
-statistic over the whole run, which the flood covers from the first cycle. Reported: the read
+statistic over the whole run; the flood starts when the daemon's socket appears (a flood during
+the start-up only delays the service) and covers the rest, all but about the first second. Reported: the read
 phase's p50/p99/max, overruns, the largest tracking error while holding position, the frames
 refused (per second: the flood's rate as it reached the loop; a Python sender on a loaded
 machine reaches less than it asks for), and the sensor frames lost. The flood sender shares the
@@ -45,20 +46,24 @@ def one_run(duration: float, rate: float | None, max_rx: int) -> dict:
     with NetNs() as ns:
         dsp = ns.popen(PS + ["sim-plant", "-i", "udp_multicast", "-c", ns.group, *RT, *TOLERANT], cwd=REPO,
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        sock = Path(f"/tmp/psflood-{os.getpid()}.sock")
+        run = ns.popen(PS + ["run", "-i", "udp_multicast", "-c", ns.group, "--socket", str(sock), "--enable",
+                             "--duration", str(duration), "--set", f"rig.e2e.max_rx_frames={max_rx}", *TOLERANT],
+                       cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         flood = None
-        if rate:
+        if rate:  # once the loop runs (its service answers): a flood at start-up only slows the start
+            end = time.monotonic() + 120
+            while not sock.exists() and run.poll() is None and time.monotonic() < end:
+                time.sleep(0.05)
             flood = ns.popen([sys.executable, "-m", "hal.bench.attack", "-c", ns.group, "flood", "--rate", str(rate),
                               "--duration", "600"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            time.sleep(2.0)  # the flood is on before the loop starts
-        sock = f"/tmp/psflood-{os.getpid()}.sock"
-        run = ns.run(PS + ["run", "-i", "udp_multicast", "-c", ns.group, "--socket", sock, "--enable",
-                           "--duration", str(duration), "--set", f"rig.e2e.max_rx_frames={max_rx}", *TOLERANT],
-                     cwd=REPO, capture_output=True, text=True, timeout=duration + 120)
+        out, err = run.communicate(timeout=duration + 180)
         if flood is not None:
             flood.kill()
             flood.communicate(timeout=20)
         dsp.send_signal(signal.SIGTERM)
         dsp.communicate(timeout=20)
+    run = subprocess.CompletedProcess(run.args, run.returncode, out, err)
     if run.returncode != 0 and "{" not in run.stdout:
         raise RuntimeError(f"pneuservo run failed: {run.stderr.strip()[-800:]}")
     final = last_json(run.stdout)
