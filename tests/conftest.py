@@ -30,6 +30,15 @@ RT = ["--realtime", "10"] if os.geteuid() == 0 else []
 STALL_TOLERANT = ["--set", "rig.sensor_timeout=0.25"]
 
 
+@pytest.fixture(autouse=True)
+def private_runtime_dir(tmp_path_factory, monkeypatch) -> None:
+    """A daemon a test starts without --socket binds in $XDG_RUNTIME_DIR (pneuservo.daemon.paths):
+    each test gets its own, so concurrent test runs on one machine never meet on /tmp's socket."""
+    d = tmp_path_factory.mktemp("xdg")
+    d.chmod(0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(d))
+
+
 @pytest.fixture
 def netns() -> Iterator[NetNs]:
     """A fresh network namespace (lo only, multicast routed on it) per test; torn down after,
