@@ -36,33 +36,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the daemon's socket (default: --config's daemon.socket, else the standard places "
                         "in the order pneuservo run binds them: $XDG_RUNTIME_DIR, /run/pneuservo, /tmp)")
     p.add_argument("--config", metavar="FILE", help="config file to take daemon.socket from")
-    p.add_argument("--json", action="store_true", help="print the raw JSON reply (SI units, null for none)")
-    p.add_argument("--human", action="store_true", help="show lengths in mm, pressures in bar, times in ms "
-                                                          "(default: SI units, m, Pa, s)")
+    add_output_arguments(p, False)
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout (default 5 s)")
+    # --json and --human also after the command (`ctl status --human`), as users type them
+    after = argparse.ArgumentParser(add_help=False)
+    add_output_arguments(after, argparse.SUPPRESS)
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def add(name: str, **kw) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[after], **kw)
+
     for name in ("status", "enable", "disable", "quick-stop", "reset-fault", "reset-estimates", "faults", "reload"):
-        sub.add_parser(name, help=COMMANDS[name].doc)
-    move = sub.add_parser("move", help=COMMANDS["move"].doc)
+        add(name, help=COMMANDS[name].doc)
+    move = add("move", help=COMMANDS["move"].doc)
     move.add_argument("position", type=float, help="target [m], absolute")
     for opt, unit in (("vmax", "m/s"), ("amax", "m/s^2"), ("jmax", "m/s^3"), ("tolerance", "m"), ("dwell", "s")):
         move.add_argument(f"--{opt}", type=float, metavar=unit.upper().replace("^", ""), help=f"[{unit}]")
     move.add_argument("--wait", action="store_true", help="return when the motion is complete")
     move.add_argument("--wait-timeout", type=float, default=60.0, metavar="S", help="give up after (default 60 s)")
-    traj = sub.add_parser("trajectory", help=COMMANDS["trajectory"].doc)
+    traj = add("trajectory", help=COMMANDS["trajectory"].doc)
     traj.add_argument("spec", help="KIND:key=value,... e.g. sine:amplitude=0.05,frequency=1")
-    ctrl = sub.add_parser("controller", help=COMMANDS["controller"].doc)
+    ctrl = add("controller", help=COMMANDS["controller"].doc)
     ctrl.add_argument("kind")
-    gains = sub.add_parser("gains", help=COMMANDS["gains"].doc)
+    gains = add("gains", help=COMMANDS["gains"].doc)
     gains.add_argument("kind")
     gains.add_argument("values", nargs="+", metavar="NAME=VALUE", help="value in YAML syntax, e.g. k1=80")
     from pneuservo.daemon.telemetry import RECORD_RULE
 
-    rec = sub.add_parser("record", help=COMMANDS["record"].doc,
+    rec = add("record", help=COMMANDS["record"].doc,
                          description=f"{COMMANDS['record'].doc}. Paths: {RECORD_RULE}, as for pneuservo run --record.")
     rec.add_argument("action", choices=("start", "stop"))
     rec.add_argument("path", nargs="?", help="recording file inside telemetry.directory "
                                              "(default: run-YYYYmmdd-HHMMSS.npy)")
+
+
+def add_output_arguments(p: argparse.ArgumentParser, default) -> None:
+    p.add_argument("--json", action="store_true", default=default,
+                   help="print the raw JSON reply (SI units, null for none)")
+    p.add_argument("--human", action="store_true", default=default,
+                   help="show lengths in mm, pressures in bar, times in ms (default: SI units, m, Pa, s)")
 
 
 def request_args(args: argparse.Namespace) -> dict[str, Any]:
