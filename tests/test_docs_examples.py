@@ -187,8 +187,8 @@ def test_no_command_hides_in_an_unfenced_code_block():
 
 
 def test_the_repository_points_nowhere_outside_it():
-    res = subprocess.run(["git", "grep", "-n", "-E", r"\.\./shared|/work/shared"], cwd=REPO,
-                         capture_output=True, text=True)
+    pattern = r"\.\./share[d]|/work/share[d]"  # [d]: so that this line does not match itself
+    res = subprocess.run(["git", "grep", "-n", "-E", pattern], cwd=REPO, capture_output=True, text=True)
     assert res.returncode in (0, 1) and res.stdout == ""
 
 
