@@ -122,6 +122,32 @@ class Condition:
     margin: float
 
 
+def discrete_conditions(kind: str, gains, dt: float) -> list[Condition]:
+    """The stability conditions that can be checked at the loop period dt, for DSC and MDSC.
+
+    Each surface loop S_i' = -k_i S_i, run once per period, moves S_i by k_i dt of itself
+    per period: k_i dt >= 1 overshoots zero within one period and the loop rings or
+    diverges, whatever the Lyapunov argument (which is continuous-time) says. MDSC's robust
+    term D^ sat(S3/eps) adds up to D_max/eps to k3 inside the boundary layer. Necessary, not
+    sufficient: refused unless forced. (tau_i >= 2 dt, the filters', is enforced by the
+    config itself.) PID and FFOPID have none that the config can check: [] for them.
+    """
+    if kind not in ("dsc", "mdsc"):
+        return []
+    conds = [Condition(f"k{i} dt < 1  (k{i} = {k:g} 1/s: {k * dt:.3g})", k * dt < 1.0, 1.0 - k * dt)
+             for i, k in ((1, gains.k1), (2, gains.k2), (3, gains.k3))]
+    if kind == "mdsc":
+        k = gains.k3 + gains.D_max / gains.eps
+        conds.append(Condition(f"(k3 + D_max/eps) dt < 1  ({k * dt:.3g})", k * dt < 1.0, 1.0 - k * dt))
+    return conds
+
+
+def unstable(kind: str, gains, dt: float) -> str:
+    """The first checkable stability condition ``gains`` break at period dt, or ''."""
+    broken = [c.text for c in discrete_conditions(kind, gains, dt) if not c.holds]
+    return f"breaks the stability condition {broken[0]} at the loop period {dt:g} s" if broken else ""
+
+
 def lyapunov_conditions(
     kind: str, k1: float, k2: float, k3: float, tau2: float, tau3: float, b: float | None = None
 ) -> tuple[float, list[Condition]]:

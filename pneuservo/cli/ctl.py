@@ -61,6 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     gains = add("gains", help=COMMANDS["gains"].doc)
     gains.add_argument("kind")
     gains.add_argument("values", nargs="+", metavar="NAME=VALUE", help="value in YAML syntax, e.g. k1=80")
+    gains.add_argument("--force", action="store_true",
+                       help="apply gains that break the checkable stability conditions (logged at warning)")
     from pneuservo.daemon.telemetry import RECORD_RULE
 
     rec = add("record", help=COMMANDS["record"].doc,
@@ -89,7 +91,7 @@ def request_args(args: argparse.Namespace) -> dict[str, Any]:
     if args.cmd == "controller":
         return {"kind": args.kind}
     if args.cmd == "gains":
-        return {"kind": args.kind, "values": parse_values(args.values)}
+        return {"kind": args.kind, "values": parse_values(args.values), **({"force": True} if args.force else {})}
     if args.cmd == "record":
         return {"action": args.action, **({"path": args.path} if args.path else {})}
     return {}

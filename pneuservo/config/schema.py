@@ -18,7 +18,7 @@ from pneuservo.daemon.rt import RealtimeConfig
 from pneuservo.daemon.supervisor import SafetyConfig
 from pneuservo.daemon.telemetry import TelemetryConfig
 from pneuservo.estimator import EstimatorParams
-from pneuservo.model import Coefficients, Physical
+from pneuservo.model import Coefficients, Physical, unstable
 from pneuservo.plant.linear import Mismatch
 from pneuservo.plant.nonlinear import NonlinearParams
 from pneuservo.plant.sensors import SensorParams
@@ -53,6 +53,8 @@ class ControllerConfig:
     dsc: DSCGains = field(default_factory=DSCGains)
     mdsc: MDSCGains = field(default_factory=MDSCGains)
     ffopid: FFOPIDGains = field(default_factory=FFOPIDGains)
+    force: bool = spec(False, doc="accept gains that break the checkable stability conditions "
+                                  "(pneuservo.model.discrete_conditions); logged at warning")
 
     def gains(self, kind: str | None = None):
         return getattr(self, kind or self.kind)
@@ -103,3 +105,43 @@ class Config:
                 if tau < 2 * dt * (1 - 1e-9):
                     raise Invalid(f"controller.{kind}.{name}",
                                   f"filter time constant {tau} s is below two sample periods ({2 * dt} s)")
+            why = unstable(kind, gains, dt)
+            if why and not self.controller.force:
+                raise Invalid(f"controller.{kind}", f"{why} (controller.force: true, or --force, to run it anyway)")
+        self._check_limits()
+
+    def stroke_and_supply(self) -> tuple[float, float, float]:
+        """(stroke [m], supply [Pa abs], p_atm [Pa abs]) of the axis the limits are checked against."""
+        axis = getattr(self, "axis", None)
+        if axis is not None:
+            return axis.cylinder.stroke, axis.p_supply, axis.p_atm
+        phys = self.plant_model.physical
+        nl = self.simulator.nonlinear
+        return (phys.cylinder if phys is not None else nl.cylinder).stroke, nl.p_supply, nl.p_atm
+
+    def _check_limits(self) -> None:
+        """The safety limits against the stroke, the supply and the sensors' ranges."""
+        s, lim = self.safety, self.controller.limits
+        stroke, supply, p_atm = self.stroke_and_supply()
+        pos, pres, reg = self.rig.position, self.rig.pressure, self.rig.regulator
+        if s.x_max > stroke:
+            raise Invalid("safety.x_max", f"{s.x_max} m is beyond the stroke ({stroke} m)")
+        if s.x_min - s.x_margin < pos.x_min or s.x_max + s.x_margin > pos.x_max:
+            raise Invalid("safety.x_max" if s.x_max + s.x_margin > pos.x_max else "safety.x_min",
+                          f"[x_min - x_margin, x_max + x_margin] = [{s.x_min - s.x_margin:.6g}, "
+                          f"{s.x_max + s.x_margin:.6g}] m leaves the position sensor's range "
+                          f"[{pos.x_min}, {pos.x_max}] m (rig.position)")
+        if s.following_error > stroke / 2:
+            raise Invalid("safety.following_error", f"{s.following_error} m is over half the stroke ({stroke} m): "
+                                                    "the piston would reach an end first")
+        if max(lim.u_max, -lim.u_min) > reg.p_max:
+            raise Invalid("controller.limits.u_max" if lim.u_max > reg.p_max else "controller.limits.u_min",
+                          f"|u| up to {max(lim.u_max, -lim.u_min):.6g} Pa is beyond the regulator's range "
+                          f"(rig.regulator.p_max {reg.p_max:.6g} Pa)")
+        if s.p_max > 2 * supply:
+            raise Invalid("safety.p_max", f"{s.p_max:.6g} Pa abs is over twice the supply ({supply:.6g} Pa abs): "
+                                          "no chamber gets there before the cylinder's rating")
+        if not lim.u_max + p_atm <= s.p_max <= pres.p_max:
+            raise Invalid("safety.p_max", f"{s.p_max:.6g} Pa abs must lie between the largest command plus p_atm "
+                          f"({lim.u_max + p_atm:.6g} Pa) and the pressure sensor's range (rig.pressure.p_max "
+                          f"{pres.p_max:.6g} Pa)")

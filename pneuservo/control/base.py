@@ -27,8 +27,8 @@ class Reference:
 class OutputLimits:
     """Saturation of u [Pa gauge]: the regulator's range, signed by the valve."""
 
-    u_min: float = spec(-6e5, le=0, unit="Pa")
-    u_max: float = spec(6e5, ge=0, unit="Pa")
+    u_min: float = spec(-6e5, ge=-1e7, le=0, unit="Pa")
+    u_max: float = spec(6e5, ge=0, le=1e7, unit="Pa")
 
     def check(self) -> None:
         if self.u_max - self.u_min <= 0:

@@ -43,11 +43,11 @@ class DSCGains:
     the values control.md quotes for the worked default.
     """
 
-    k1: float = spec(100.0, gt=0, unit="1/s", doc="position surface gain")
-    k2: float = spec(100.0, gt=0, unit="1/s", doc="velocity surface gain")
-    k3: float = spec(100.0, gt=0, unit="1/s", doc="acceleration surface gain")
-    tau2: float = spec(0.002, gt=0, unit="s", doc="filter of the virtual velocity x2d")
-    tau3: float = spec(0.002, gt=0, unit="s", doc="filter of the virtual acceleration x3d")
+    k1: float = spec(100.0, gt=0, le=1e6, unit="1/s", doc="position surface gain")
+    k2: float = spec(100.0, gt=0, le=1e6, unit="1/s", doc="velocity surface gain")
+    k3: float = spec(100.0, gt=0, le=1e6, unit="1/s", doc="acceleration surface gain")
+    tau2: float = spec(0.002, gt=0, le=1.0, unit="s", doc="filter of the virtual velocity x2d")
+    tau3: float = spec(0.002, gt=0, le=1.0, unit="s", doc="filter of the virtual acceleration x3d")
     lead: bool = spec(False, doc="feed forward the instantaneous filter slope (a - xf)/tau instead of the "
                                  "state's rate over the period: a delay compensation of (dt/tau)/(1 - e^(-dt/tau))")
 

@@ -115,17 +115,17 @@ class FFOPIDGains:
     and a noisy command (the derivative's gain at omega_h is about 2.6e9 Pa/m).
     """
 
-    kp: float = spec(8.0e7, ge=0, unit="Pa/m")
-    ki: float = spec(3.0e8, ge=0, unit="Pa/(m s^lambda)")
-    kd: float = spec(1.65e4, ge=0, unit="Pa s^mu/m")
+    kp: float = spec(8.0e7, ge=0, le=1e11, unit="Pa/m")
+    ki: float = spec(3.0e8, ge=0, le=1e12, unit="Pa/(m s^lambda)")
+    kd: float = spec(1.65e4, ge=0, le=1e8, unit="Pa s^mu/m")
     lam: float = spec(1.2, gt=0, lt=2, doc="integral order lambda")
     mu: float = spec(1.74, gt=0, lt=2, doc="derivative order mu")
-    omega_b: float = spec(0.1, gt=0, unit="rad/s", doc="Oustaloup band, low edge")
-    omega_h: float = spec(1000.0, gt=0, unit="rad/s", doc="Oustaloup band, high edge")
+    omega_b: float = spec(0.1, gt=0, le=1e4, unit="rad/s", doc="Oustaloup band, low edge")
+    omega_h: float = spec(1000.0, gt=0, le=1e6, unit="rad/s", doc="Oustaloup band, high edge")
     order: int = spec(5, ge=1, le=10, doc="Oustaloup approximation order N (2N+1 poles)")
-    e_scale: float = spec(4e-4, gt=0, unit="m", doc="fuzzy input scaling of the error")
-    de_scale: float = spec(0.028, gt=0, unit="m/s", doc="fuzzy input scaling of the error rate")
-    tau_de: float = spec(0.005, gt=0, unit="s", doc="filter on de/dt for the scheduler")
+    e_scale: float = spec(4e-4, gt=0, le=1.0, unit="m", doc="fuzzy input scaling of the error")
+    de_scale: float = spec(0.028, gt=0, le=100.0, unit="m/s", doc="fuzzy input scaling of the error rate")
+    tau_de: float = spec(0.005, gt=0, le=1.0, unit="s", doc="filter on de/dt for the scheduler")
     fuzzy: bool = spec(True, doc="schedule the gains (false: a plain fractional-order PID)")
 
     def check(self) -> None:

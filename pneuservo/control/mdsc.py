@@ -72,21 +72,21 @@ class MDSCGains(DSCGains):
     0.174 mm RMS worst, and the linear claims hold (`pneuservo paper`).
     """
 
-    k3: float = spec(150.0, gt=0, unit="1/s", doc="acceleration surface gain")
+    k3: float = spec(150.0, gt=0, le=1e6, unit="1/s", doc="acceleration surface gain")
 
-    gamma_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, doc="adaptation gains g_1..g_3")
-    eta_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, doc="leakage toward th0")
-    gamma_0: float = spec(1e4, ge=0, doc="adaptation gain g_0 of the bias d0^")
-    eta_0: float = spec(8e-4, ge=0, doc="leakage of d0^ toward d00")
-    d00: float = spec(0.0, unit="m/s^3", doc="nominal bias d00 (a known load, -K2 F / A)")
-    d0_max: float = spec(5000.0, gt=0, unit="m/s^3", doc="projection bound of |d0^|")
-    gamma_beta: float = spec(2e-5, ge=0, doc="adaptation gain of beta^")
-    eta_beta: float = spec(3e3, ge=0, doc="leakage of beta^ toward A/K1")
-    beta_range: tuple[float, float] = spec((0.25, 4.0), gt=0, doc="projection of beta^, factors of A/K1")
-    gamma_D: float = spec(200.0, ge=0, doc="adaptation gain of D^")
-    eta_D: float = spec(2.5e-4, ge=0, doc="leakage of D^ toward 0")
-    D_max: float = spec(1500.0, gt=0, unit="m/s^3", doc="projection bound of D^")
-    eps: float = spec(2.0, gt=0, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
+    gamma_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, le=1e12, doc="adaptation gains g_1..g_3")
+    eta_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, le=1e6, doc="leakage toward th0")
+    gamma_0: float = spec(1e4, ge=0, le=1e9, doc="adaptation gain g_0 of the bias d0^")
+    eta_0: float = spec(8e-4, ge=0, le=1e3, doc="leakage of d0^ toward d00")
+    d00: float = spec(0.0, ge=-1e6, le=1e6, unit="m/s^3", doc="nominal bias d00 (a known load, -K2 F / A)")
+    d0_max: float = spec(5000.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of |d0^|")
+    gamma_beta: float = spec(2e-5, ge=0, le=1.0, doc="adaptation gain of beta^")
+    eta_beta: float = spec(3e3, ge=0, le=1e8, doc="leakage of beta^ toward A/K1")
+    beta_range: tuple[float, float] = spec((0.25, 4.0), gt=0, le=100, doc="projection of beta^, factors of A/K1")
+    gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
+    eta_D: float = spec(2.5e-4, ge=0, le=1.0, doc="leakage of D^ toward 0")
+    D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
+    eps: float = spec(2.0, gt=0, le=1e3, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
 
     def check(self) -> None:
         lo, hi = self.beta_range

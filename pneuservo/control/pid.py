@@ -37,11 +37,11 @@ class PIDGains:
     search gives 25 mm at 1.6 Hz and 40 mm at 5 Hz instead of 3 and 16 mm).
     """
 
-    kp: float = spec(1.9e6, ge=0, unit="Pa/m")
-    ki: float = spec(1.2e7, ge=0, unit="Pa/(m s)")
-    kd: float = spec(6.7e4, ge=0, unit="Pa s/m")
-    tau_d: float = spec(0.005, gt=0, unit="s", doc="derivative filter time constant")
-    kff_v: float = spec(7.6e4, ge=0, unit="Pa s/m", doc="velocity feedforward")
+    kp: float = spec(1.9e6, ge=0, le=1e10, unit="Pa/m")
+    ki: float = spec(1.2e7, ge=0, le=1e12, unit="Pa/(m s)")
+    kd: float = spec(6.7e4, ge=0, le=1e8, unit="Pa s/m")
+    tau_d: float = spec(0.005, gt=0, le=1.0, unit="s", doc="derivative filter time constant")
+    kff_v: float = spec(7.6e4, ge=0, le=1e8, unit="Pa s/m", doc="velocity feedforward")
 
 
 class PID(Controller):

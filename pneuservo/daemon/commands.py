@@ -119,17 +119,19 @@ def _gains_class(kind: str) -> type:
 
 
 def validate_gains(kind: str, values: Mapping[str, Any], current: Any = None,
-                   cfg: Config | None = None) -> Any:
+                   cfg: Config | None = None, force: bool = False) -> Any:
     """The ``kind`` gains dataclass with ``values`` merged over ``current`` (default: cfg's,
     else the defaults), built and checked like the config; with ``cfg``, the root checks
-    (e.g. filter time constants against the loop period) apply too. Raises CommandError."""
+    (filter time constants and the stability conditions at the loop period, the latter
+    skipped with ``force``) apply too. Raises CommandError."""
     if current is None:
         current = cfg.controller.gains(kind) if cfg is not None else _gains_class(kind)()
     try:
         gains = build(_gains_class(kind), {**to_dict(current), **dict(values)}, path=kind)
         if cfg is not None:
             # replace() runs no check(): the root's cross-section checks are run explicitly
-            controller = dataclasses.replace(cfg.controller, **{kind: gains})
+            controller = dataclasses.replace(cfg.controller, **{kind: gains},
+                                             force=cfg.controller.force or force)
             _root_check(dataclasses.replace(cfg, controller=controller))
     except BuildError as exc:
         raise CommandError(f"gains: {exc}") from None
@@ -178,7 +180,7 @@ def make_command(name: Any, args: Any = None, cfg: Config | None = None) -> Comm
         except (OverflowError, ValueError, TypeError, RecursionError, OSError) as exc:
             raise CommandError(f"trajectory: {built.spec[:60]!r}: {exc}") from None
     elif name == "gains":
-        gains = validate_gains(built.kind, built.values, cfg=cfg)
+        gains = validate_gains(built.kind, built.values, cfg=cfg, force=built.force)
         values["values"] = {k: getattr(gains, k) for k in built.values}
         values["gains"] = gains
     return Command(name, values)

@@ -35,6 +35,7 @@ from pneuservo.daemon.reference import Extent, Mode, ReferenceGenerator
 from pneuservo.daemon.supervisor import (BLOCKS_ENABLE, BLOCKS_RESET, FaultCode, FaultLevel, FaultRecord,
                                          Supervisor)
 from pneuservo.errors import CommandError
+from pneuservo.model import unstable
 from pneuservo.trajectory import Move
 
 if TYPE_CHECKING:
@@ -53,13 +54,13 @@ class DriveState(enum.Enum):
 class DriveConfig:
     """'drive' section: the quick stop and the defaults of a move."""
 
-    quick_stop_deceleration: float = spec(2.0, gt=0, unit="m/s^2")
-    quick_stop_jerk: float = spec(200.0, gt=0, unit="m/s^3")
-    vmax: float = spec(0.2, gt=0, unit="m/s", doc="move default")
-    amax: float = spec(2.0, gt=0, unit="m/s^2", doc="move default")
-    jmax: float = spec(50.0, gt=0, unit="m/s^3", doc="move default")
-    tolerance: float = spec(0.001, gt=0, unit="m", doc="motion-complete band (move default)")
-    dwell: float = spec(0.05, ge=0, unit="s", doc="time inside the band (move default)")
+    quick_stop_deceleration: float = spec(2.0, gt=0, le=1000, unit="m/s^2")
+    quick_stop_jerk: float = spec(200.0, gt=0, le=1e6, unit="m/s^3")
+    vmax: float = spec(0.2, gt=0, le=20, unit="m/s", doc="move default")
+    amax: float = spec(2.0, gt=0, le=1000, unit="m/s^2", doc="move default")
+    jmax: float = spec(50.0, gt=0, le=1e6, unit="m/s^3", doc="move default")
+    tolerance: float = spec(0.001, gt=0, le=0.1, unit="m", doc="motion-complete band (move default)")
+    dwell: float = spec(0.05, ge=0, le=60, unit="s", doc="time inside the band (move default)")
     v_limit: float = spec(1.0, gt=0, le=20, unit="m/s",
                           doc="the axis's velocity limit: a trajectory or move demanding more is refused")
     a_limit: float = spec(25.0, gt=0, le=1000, unit="m/s^2",
@@ -443,10 +444,11 @@ class Drive:
         if kind not in self.controllers:
             raise CommandError(f"{name}: unknown kind {kind!r} (known: {', '.join(self.controllers)})")
         values = args.get("values") or {}
-        gains = self._validate_gains(kind, values, current=self.cfg.controller.gains(kind), cfg=self.cfg)
+        gains = self._validate_gains(kind, values, current=self.cfg.controller.gains(kind), cfg=self.cfg,
+                                     force=bool(args.get("force")))
         self.controllers[kind].set_gains(gains)
         self.cfg = dataclasses.replace(self.cfg, controller=dataclasses.replace(self.cfg.controller, **{kind: gains}))
-        return {"kind": kind, "gains": to_dict(gains)}
+        return {"kind": kind, "gains": to_dict(gains), "unstable": unstable(kind, gains, self.dt)}
 
     # -- reload and queries -------------------------------------------------------------
 

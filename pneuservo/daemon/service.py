@@ -164,6 +164,8 @@ class Service(SocketServer):
         elif ok and p.cmd.name == "gains":  # the next partial gains merge over these
             controller = dataclasses.replace(self.cfg.controller, **{p.cmd.args["kind"]: p.cmd.args["gains"]})
             self.cfg = dataclasses.replace(self.cfg, controller=controller)
+            if isinstance(result, dict) and result.get("unstable"):
+                self.log.warning("gains_forced", kind=p.cmd.args["kind"], reason=result["unstable"])
         elif ok and p.cmd.name == "faults" and isinstance(result, dict):
             result = {**result, "earlier": self.faultlog.earlier()}  # from the runs before a restart
         if not late:
@@ -217,7 +219,25 @@ class Service(SocketServer):
             self.log.warning("reload_daemon_section_ignored", keys=changed, reason="applies at the next start")
         new = dataclasses.replace(new, daemon=self.cfg.daemon)
         self.log.info("reload", file=str(self.config_path or "default"))
+        self.warn_changes(self.cfg, new)
         self.forward(client, client_id, Command("reload", {"config": new}))
+
+    def warn_changes(self, old: Any, new: Any) -> None:
+        """A reload that changes a safety limit or the output limits, or brings forced unstable
+        gains, is logged at warning: the drive is about to run with other protections."""
+        from pneuservo.config.typed import to_dict
+        from pneuservo.model import unstable
+
+        for section, a, b in (("safety", old.safety, new.safety), ("controller.limits", old.controller.limits,
+                                                                   new.controller.limits)):
+            da, db = to_dict(a), to_dict(b)
+            changes = {k: [da[k], db[k]] for k in da if da[k] != db[k]}
+            if changes:
+                self.log.warning("reload_limits_changed", section=section, changes=changes)
+        for kind in ("dsc", "mdsc"):
+            why = unstable(kind, new.controller.gains(kind), new.loop.period)
+            if why:
+                self.log.warning("reload_gains_forced", kind=kind, reason=why)
 
     def record(self, action: str, path: str | None, from_client: bool = False) -> tuple[bool, Any]:
         """Start or stop the Writer; (True, result) or (False, one-line reason)."""

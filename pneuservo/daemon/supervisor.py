@@ -96,18 +96,20 @@ class SafetyConfig:
     """Thresholds of the supervisor ('safety' section). 0 switches a time-based check off
     where the doc says so."""
 
-    x_min: float = spec(0.005, ge=0, unit="m", doc="software end position, low (absolute)")
-    x_max: float = spec(0.295, gt=0, unit="m", doc="software end position, high (absolute)")
-    x_margin: float = spec(0.003, ge=0, unit="m",
+    x_min: float = spec(0.005, ge=0, le=10, unit="m", doc="software end position, low (absolute)")
+    x_max: float = spec(0.295, gt=0, le=10, unit="m", doc="software end position, high (absolute)")
+    x_margin: float = spec(0.003, ge=0, le=0.05, unit="m",
                            doc="the measured position may pass the end positions by this much")
     end_position_level: Literal["stop", "disable"] = "stop"
-    slew_rate: float = spec(1e8, gt=0, unit="Pa/s", doc="largest rate of change of u")
-    following_error: float = spec(0.02, gt=0, unit="m")
-    following_time: float = spec(0.2, ge=0, unit="s", doc="the error must exceed the limit this long")
+    slew_rate: float = spec(1e8, gt=0, le=1e11, unit="Pa/s", doc="largest rate of change of u")
+    following_error: float = spec(0.02, gt=0, le=5, unit="m", doc="at most half the stroke")
+    following_time: float = spec(0.2, ge=0, le=10, unit="s", doc="the error must exceed the limit this long")
     following_level: Literal["stop", "disable"] = "disable"
     sensor_timeout: float = spec(0.01, gt=0, le=10, unit="s", doc="largest sample age")
     heartbeat_timeout: float = spec(0.35, gt=0, le=60, unit="s", doc="largest age of the DSP's heartbeat")
-    p_max: float = spec(7.5e5, gt=0, unit="Pa abs", doc="largest chamber pressure")
+    p_max: float = spec(7.5e5, gt=0, le=1e8, unit="Pa abs",
+                        doc="largest chamber pressure: at least the largest command plus p_atm, "
+                            "inside the pressure sensor's range")
     stuck_time: float = spec(0.5, ge=0, le=60, unit="s",
                              doc="an unchanged position reading this long while enabled is a stuck "
                                  "sensor (needs sensor noise above its resolution); 0 = off")
@@ -125,7 +127,7 @@ class SafetyConfig:
     oscillation_band: float = spec(0.002, ge=0, le=1, unit="m", doc="error a swing needs")
     oscillation_window: float = spec(0.15, gt=0, le=10, unit="s",
                                      doc="the swings, or a following error on both sides, inside this time")
-    overrun_max: int = spec(20, ge=1, doc="overruns allowed per window")
+    overrun_max: int = spec(20, ge=1, le=10**9, doc="overruns allowed per window")
     overrun_window: float = spec(1.0, gt=0, le=60, unit="s")
 
     def check(self) -> None:
