@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 import yaml
@@ -162,3 +165,23 @@ def test_nonlinear_plant_recovers_its_mid_stroke_linearisation_within_15_percent
     # The time-domain fit on the same record does not get there (module docstring, docs/commissioning.md).
     td = idm.identify(idm.from_columns(run.data, "sim"), cfg.plant_model.resolved())
     assert np.max(np.abs(ratios(td.coefficients) / target - 1.0)) > 0.15
+
+
+def test_a_faulted_rig_run_exits_2_and_writes_nothing(tmp_path, capsys):
+    rec, out = tmp_path / "exc.npy", tmp_path / "model.yaml"
+    # a following-error limit the excitation cannot hold: the run faults (302) part way
+    code = cli(["identify", "--rig", "--no-realtime", "--duration", "2", "--record", str(rec), "--out", str(out),
+                "--set", "safety.following_error=0.0005", "--set", "safety.following_time=0"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("pneuservo identify: the excitation run faulted, nothing written: fault 302")
+    assert not out.exists() and not rec.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_degenerate_fit_is_named(linear_run):
+    cfg, run = linear_run
+    fit = idm.identify(idm.from_columns(run.data, "linear"), cfg.plant_model.resolved(), 0.3, 2.0)
+    assert idm.degenerate(fit) == ""
+    bad = dataclasses.replace(fit, b=5.5e-20, rel_std={**fit.rel_std, "B/A": math.inf})
+    assert idm.degenerate(bad) == "B/A = 5.5e-20 +- inf %: the data do not determine it"
+    assert "K1/A = -1 is not a finite positive value" == idm.degenerate(dataclasses.replace(fit, lam=-1.0))

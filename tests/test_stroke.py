@@ -55,9 +55,9 @@ def test_a_ramp_brakes_to_a_stop_inside_the_margin_and_never_faults(bench, slope
 
 @pytest.mark.parametrize("spec,why", [
     ("sine:amplitude=0.2,frequency=1", "is outside the software end positions"),
-    ("sine:amplitude=0.1,frequency=5", "over drive.v_limit 1 m/s"),
-    ("sine:amplitude=0.01,frequency=10", "over drive.a_limit 25 m/s^2"),
-    ("ramp:slope=2", "over drive.v_limit"),
+    ("sine:amplitude=0.1,frequency=5", "over drive.v_limit 2 m/s"),
+    ("sine:amplitude=0.01,frequency=25", "over drive.a_limit 200 m/s^2"),
+    ("ramp:slope=3", "over drive.v_limit"),
     ("chirp:amplitude=0.02,f0=0.5,f1=5,duration=10,", ""),
     ("move:distance=0.2", "outside the software end positions"),  # from 0.15 m
 ])
@@ -85,8 +85,8 @@ def test_the_extent_is_found_between_samples_of_a_fast_sine():
 
 def test_move_over_the_axis_limits_is_refused(bench):
     b = bench().enabled()
-    with pytest.raises(CommandError, match=r"^move: vmax 2 m/s, amax 2 m/s\^2: over the axis's drive.v_limit 1 m/s"):
-        b.cmd("move", position=0.2, vmax=2.0)
+    with pytest.raises(CommandError, match=r"^move: vmax 3 m/s, amax 2 m/s\^2: over the axis's drive.v_limit 2 m/s"):
+        b.cmd("move", position=0.2, vmax=3.0)
     assert b.drive.gen.mode.value == "hold"
 
 

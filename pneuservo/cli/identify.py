@@ -88,6 +88,9 @@ def main(args: argparse.Namespace) -> int:
             fit = identify.identify(rec, prior, args.holdout, args.segment)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    why = identify.degenerate(fit)
+    if why:
+        raise CommandError(f"the fit is degenerate, nothing written: {why}")
     print(f"recording: {rec.source}, {rec.x.size} samples at {1 / rec.dt:.0f} Hz")
     lines = identify.report(fit, prior, "prior")
     gains = {k: cfg.controller.gains(k) for k in ("pid", "dsc", "mdsc")}

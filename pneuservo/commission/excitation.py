@@ -168,8 +168,19 @@ def rig_run(cfg: Config, excitation: Excitation, record_path: str, profile_path:
     record = Path(record_path).absolute()
     cfg = sim.replace_path(cfg, "telemetry.directory", str(record.parent))
     summary: dict = {}
-    code = run_loop(cfg, duration=excitation.duration + 0.3, realtime=realtime, enable=True,
-                    trajectory=f"profile:file={profile_path}", record=record.name, summary=summary)
-    if code != 0:
-        raise CommandError(f"the excitation run ended with code {code}: {summary.get('fault') or summary}")
+    try:
+        code = run_loop(cfg, duration=excitation.duration + 0.3, realtime=realtime, enable=True,
+                        trajectory=f"profile:file={profile_path}", record=record.name, summary=summary)
+    except CommandError as exc:  # refused at start-up
+        for path in (record, Path(profile_path)):
+            path.unlink(missing_ok=True)
+        raise CommandError(f"the excitation run did not start, nothing written: {exc}") from None
+    faults = [f for f in summary.get("faults", []) if f.get("level") != "warning"]
+    if code != 0 or faults or summary.get("state") == "fault":
+        for path in (record, Path(profile_path)):  # a faulted run identifies nothing: nothing is left
+            path.unlink(missing_ok=True)
+        first = faults[0] if faults else {}
+        what = f"fault {first.get('code')} {first.get('name', '')}: {first.get('message', '')}" if first \
+            else f"ended with code {code} in state {summary.get('state')}"
+        raise CommandError(f"the excitation run faulted, nothing written: {what}")
     return summary

@@ -131,6 +131,19 @@ class Fit:
         return Coefficients(A=self.A, B=self.b * self.A, C=self.c * self.A, K1=self.lam * self.A, K2=K2)
 
 
+def degenerate(fit: Fit) -> str:
+    """Why a fit cannot be used as a model, or '': a ratio that is not finite and positive (C/A
+    may be 0), or whose one-sigma uncertainty is not finite or over 100 % (the data did not
+    determine it)."""
+    for name, value in fit.ratios.items():
+        if not math.isfinite(value) or value < 0 or (value == 0 and name != "C/A"):
+            return f"{name} = {value:.3g} is not a finite positive value"
+    for name, rel in fit.rel_std.items():
+        if not math.isfinite(rel) or rel > 1.0:
+            return f"{name} = {fit.ratios.get(name, math.nan):.3g} +- {rel * 100:.3g} %: the data do not determine it"
+    return ""
+
+
 def discretise(lam: float, b: float, c: float, dt: float, tau_r: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """ZOH discretisation of lam / ((tau_r s + 1)(s^3 + b s^2 + c s)): (numerator, denominator) in z^-1.
 

@@ -61,10 +61,12 @@ class DriveConfig:
     jmax: float = spec(50.0, gt=0, le=1e6, unit="m/s^3", doc="move default")
     tolerance: float = spec(0.001, gt=0, le=0.1, unit="m", doc="motion-complete band (move default)")
     dwell: float = spec(0.05, ge=0, le=60, unit="s", doc="time inside the band (move default)")
-    v_limit: float = spec(1.0, gt=0, le=20, unit="m/s",
-                          doc="the axis's velocity limit: a trajectory or move demanding more is refused")
-    a_limit: float = spec(25.0, gt=0, le=1000, unit="m/s^2",
-                          doc="the axis's acceleration limit (the docs' 20 mm 5 Hz chirp needs 19.7)")
+    v_limit: float = spec(2.0, gt=0, le=20, unit="m/s",
+                          doc="the axis's velocity limit: a trajectory or move demanding more is refused "
+                              "(half the worked default's choked exhaust speed, 4.3 m/s)")
+    a_limit: float = spec(200.0, gt=0, le=1e4, unit="m/s^2",
+                          doc="the axis's acceleration limit (40 % of the full supply on the worked default's "
+                              "piston and 1 kg, (p_s - p_atm) S1 / m = 480 m/s^2)")
     brake_margin: float = spec(0.005, ge=0, le=0.1, unit="m",
                                doc="a ramp is braked to a stop this far inside the software end position")
 
