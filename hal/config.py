@@ -73,15 +73,15 @@ class ValveConfig:
     Defaults (measured on the nonlinear plant, MDSC, docs/control.md section 1): h = 10 kPa,
     above the several kPa that 10 um of position noise makes of u at k = 100 /s, tau = 2 ms;
     a dwell of the 5 ms spool time (10 ms and more destabilise the loop: the law cannot reverse
-    the force for that long); a 50 um hold band, the steady-state error the loop is asked for
-    (a wider band lets the error sit there).
+    the force for that long); holding off (band 0): with a 50 um band the worst seed's 50 mm step
+    settled at 0.17 mm instead of 0.054 mm, and it did not stop the switching at rest either.
     """
 
     safe: Literal["A", "B"] = "B"
     hysteresis: float = spec(10000.0, ge=0, unit="Pa", doc="full width of the band of u around 0")
     dwell: float = spec(0.005, ge=0, unit="s", doc="minimum time between two switchings")
     spool_time: float = spec(0.005, ge=0, unit="s", doc="the spool's switching time (data sheet)")
-    hold_band: float = spec(5e-5, ge=0, unit="m", doc="|S1| inside which the valve holds its side at rest; 0 = never")
+    hold_band: float = spec(0.0, ge=0, unit="m", doc="|S1| inside which the valve holds its side at rest; 0 = never")
 
     def check(self) -> None:
         if self.dwell < self.spool_time:

@@ -24,19 +24,24 @@ def start(ns, d, *argv: str) -> subprocess.Popen:
     return ns.popen(PNEUSERVO + list(argv), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.slow
-def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
+def start_bench(ns, d, *dsp_args: str) -> tuple[subprocess.Popen, subprocess.Popen]:
+    """sim-plant and `run --enable` over udp_multicast in the namespace: (dsp, run)."""
     # the plant under SCHED_FIFO too (below the loop's 80): on a loaded 2-core machine a
     # SCHED_OTHER plant bunches its frames past the 10 ms sensor time-out
-    events = rundir / "dsp-events.jsonl"
-    dsp = start(netns, rundir, "sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70",
-                "--events", str(events))
+    dsp = start(ns, d, "sim-plant", "-i", "udp_multicast", "-c", ns.group, "--realtime", "70", *dsp_args)
     # Overrun supervision is the supervisor's tests' business; here a burst of them (a shared CI
     # machine stalls its vCPUs for ms at a time, SCHED_FIFO or not) must not stop the transport check.
-    run = start(netns, rundir, "run", "-i", "udp_multicast", "-c", netns.group, "--socket",
-                str(rundir / "s.sock"), "--enable", "--set", "safety.overrun_max=1000",
+    run = start(ns, d, "run", "-i", "udp_multicast", "-c", ns.group, "--socket",
+                str(d / "s.sock"), "--enable", "--set", "safety.overrun_max=1000",
                 # and a vCPU stall of tens of ms must not end it as a stale sensor either
                 "--set", "safety.sensor_timeout=0.25", "--set", "rig.sensor_timeout=0.25")
+    return dsp, run
+
+
+@pytest.mark.slow
+def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
+    events = rundir / "dsp-events.jsonl"
+    dsp, run = start_bench(netns, rundir, "--events", str(events))
     try:
         st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
         x0 = st["x"]
@@ -93,10 +98,7 @@ def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails
     """The daemon on the emulated DSP over the bus: the pressure readings freeze mid-motion (an
     injection sent to the DSP like the bench does), the drive raises the warning 105, falls back
     to the position-only Kalman filter and still completes the next moves."""
-    dsp = start(netns, rundir, "sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70")
-    run = start(netns, rundir, "run", "-i", "udp_multicast", "-c", netns.group, "--socket",
-                str(rundir / "s.sock"), "--enable", "--set", "safety.overrun_max=1000",
-                "--set", "safety.sensor_timeout=0.25", "--set", "rig.sensor_timeout=0.25")
+    dsp, run = start_bench(netns, rundir)
     try:
         st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
         x0 = st["x"]
