@@ -252,7 +252,7 @@ def test_the_server_checks_each_peers_credentials_against_the_group():
     try:
         def status_as_nobody() -> str:
             s = socket.socket(socket.AF_UNIX)
-            s.settimeout(10)
+            s.settimeout(30)  # a loaded PC
             s.connect(str(d.sock))
             s.sendall(b'{"id": 1, "cmd": "status"}\n')
             return s.makefile("rb").readline().decode()

@@ -26,7 +26,6 @@ recording and answering what is still pending.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import multiprocessing
 import os
@@ -37,6 +36,7 @@ from typing import Any
 
 from pneuservo.config.schema import Config
 from pneuservo.daemon.commands import Command, RequestError, format_reply, parse_request
+from pneuservo.daemon.dispatch import LoopQueue
 from pneuservo.daemon.faultlog import FILE as FAULTS_FILE
 from pneuservo.daemon.faultlog import FaultLog, state_directory
 from pneuservo.daemon import status
@@ -47,18 +47,6 @@ from pneuservo.errors import ConfigError
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
 STATS_PERIOD = 10.0  # s: the loop_stats log event
 _REFUSED = [name for name, _ in status.RIG].index("refused")
-MAX_IN_FLIGHT = 8  # commands in the loop's pipe at once: a stop sent now waits at most 2-3 cycles
-MAX_WAITING = 32  # requests of one connection waiting for the loop; more are refused
-
-
-@dataclasses.dataclass
-class Pending:
-    """A command sent to the loop, waiting for its answer."""
-
-    client: Client | None  # None: the service's own (SIGHUP reload)
-    client_id: Any
-    cmd: Command
-    deadline: float
 
 
 class Service(SocketServer):
@@ -71,10 +59,7 @@ class Service(SocketServer):
         super().__init__(cfg.daemon)
         self.end, self.cfg, self.config_path, self.overrides = end, cfg, config_path, tuple(overrides)
         self.log = logs.get_logger("service")
-        self.pending: dict[int, Pending] = {}  # in the loop's pipe
-        self.queue: collections.deque[Pending] = collections.deque()  # not sent yet (see forward)
-        self.expired: dict[int, Pending] = {}  # timed out: a late answer still updates our view
-        self.next_id = 1
+        self.loopq = LoopQueue(end, self.dcfg.reply_timeout, self.answer)  # commands to the loop
         self.writer: Any = None
         self.reload_flag = False
         self.term_at = 0.0
@@ -107,39 +92,11 @@ class Service(SocketServer):
             self.forward(client, req_id, cmd)
 
     def forward(self, client: Client | None, client_id: Any, cmd: Command) -> None:
-        """Send a command to the loop: a stop at once, the others through a queue that keeps at
-        most MAX_IN_FLIGHT of them in the loop's pipe, so a stop never waits behind a flood
-        (the loop takes MAX_COMMANDS a cycle)."""
+        """To the loop, through the queue that keeps a stop ahead of any flood (dispatch.py)."""
         if self.term_at and cmd.name not in STOP_COMMANDS:
             self.answer(client, client_id, False, error=f"{cmd.name}: the daemon is stopping")
             return
-        if client is not None and client.waiting >= MAX_WAITING:
-            self.answer(client, client_id, False,
-                        error=f"{cmd.name}: more than {MAX_WAITING} requests of this connection are waiting")
-            return
-        p = Pending(client, client_id, cmd, time.monotonic() + self.dcfg.reply_timeout)
-        if client is not None:
-            client.waiting += 1
-        if cmd.name in STOP_COMMANDS:
-            self.queue.appendleft(p)
-            self.send_queued(force=1)
-        else:
-            self.queue.append(p)
-            self.send_queued()
-
-    def send_queued(self, force: int = 0) -> None:
-        """Move queued commands into the loop's pipe while fewer than MAX_IN_FLIGHT are in it;
-        the first ``force`` (a stop at the head) go regardless."""
-        while self.queue and (force > 0 or len(self.pending) < MAX_IN_FLIGHT):
-            force -= 1
-            p = self.queue.popleft()
-            iid, self.next_id = self.next_id, self.next_id + 1
-            if not self.end.send_command(iid, p.cmd):
-                if p.client is not None:
-                    p.client.waiting -= 1
-                self.answer(p.client, p.client_id, False, error=f"{p.cmd.name}: the loop is not taking commands")
-                continue
-            self.pending[iid] = p
+        self.loopq.submit(client, client_id, cmd)
 
     def answer(self, client: Client | None, client_id: Any, ok: bool, result: Any = None,
                error: str = "") -> None:
@@ -149,15 +106,11 @@ class Service(SocketServer):
             self.log.error("reload_refused", error=error)
 
     def on_reply(self, iid: Any, ok: bool, result: Any, error: str) -> None:
-        p = self.pending.pop(iid, None)
-        late = p is None
+        p, late = self.loopq.take(iid)
         if late:
-            p = self.expired.pop(iid, None)
             self.log.warning("late_reply", id=iid, cmd=getattr(p, "cmd", Command("?")).name, ok=ok, error=error)
             if p is None:
                 return
-        elif p.client is not None:
-            p.client.waiting -= 1
         if ok and p.cmd.name == "reload":
             self.cfg = p.cmd.args["config"]
             self.log.info("reloaded", file=str(self.config_path or "default"))
@@ -170,23 +123,7 @@ class Service(SocketServer):
             result = {**result, "earlier": self.faultlog.earlier()}  # from the runs before a restart
         if not late:
             self.answer(p.client, p.client_id, ok, result, error)
-        self.send_queued()
-
-    def expire(self, now: float) -> None:
-        while self.queue and self.queue[0].deadline <= now and self.queue[0].cmd.name not in STOP_COMMANDS:
-            p = self.queue.popleft()  # queued in order: the head is the oldest
-            if p.client is not None:
-                p.client.waiting -= 1
-            self.answer(p.client, p.client_id, False,
-                        error=f"{p.cmd.name}: no answer from the loop within {self.dcfg.reply_timeout:g} s")
-        for iid in [i for i, p in self.pending.items() if p.deadline <= now]:
-            p = self.expired[iid] = self.pending.pop(iid)
-            if len(self.expired) > 1000:  # a loop that never answers: forget the oldest
-                del self.expired[next(iter(self.expired))]
-            if p.client is not None:
-                p.client.waiting -= 1
-            self.answer(p.client, p.client_id, False,
-                        error=f"{p.cmd.name}: no answer from the loop within {self.dcfg.reply_timeout:g} s")
+        self.loopq.send()
 
     def reply_status(self, client: Client, req_id: Any) -> None:
         st = self.end.last_status
@@ -196,7 +133,8 @@ class Service(SocketServer):
         if isinstance(st, tuple):  # the loop's raw snapshot (a dict: a test's own status)
             st = status.build(st, self.end.stats)
         extra = {"age": time.monotonic() - self.end.status_time,
-                 "service": {"clients": len(self.clients), "pending": len(self.pending), "queued": len(self.queue),
+                 "service": {"clients": len(self.clients), "pending": len(self.loopq.pending),
+                             "queued": len(self.loopq.queue),
                              "connections": {"reserved_open": self.reserved_open(), **self.counters},
                              "fault_history": self.faultlog.summary(),
                              "recording": str(self.writer.path) if self.writer is not None else None,
@@ -355,8 +293,8 @@ class Service(SocketServer):
         while True:
             now = time.monotonic()
             timeout = 0.05 if (self.writer is not None or self.end.pending) else 0.5
-            if self.pending or self.queue:
-                first = min(p.deadline for p in (*self.pending.values(), *self.queue))
+            first = self.loopq.next_deadline()
+            if first is not None:
                 timeout = max(0.0, min(timeout, first - now))
             self.serve(timeout, self.end.read_fds())
             self.end.flush()
@@ -364,7 +302,7 @@ class Service(SocketServer):
             if self.reload_flag:
                 self.reload_flag = False
                 self.reload(None)
-            self.expire(time.monotonic())
+            self.loopq.expire(time.monotonic())
             self.save_faults(time.monotonic())
             if time.monotonic() >= self.stats_at:
                 self.stats_at += STATS_PERIOD
@@ -382,11 +320,9 @@ class Service(SocketServer):
     def finish(self) -> int:
         self.on_loop(self.end.receive())
         self.save_faults(time.monotonic(), force=True)
-        while self.queue:
-            q = self.queue.popleft()
-            self.answer(q.client, q.client_id, False, error=f"{q.cmd.name}: the loop stopped")
-        for iid in list(self.pending):
-            self.on_reply(iid, False, None, f"{self.pending[iid].cmd.name}: the loop stopped")
+        self.loopq.flush_queue("the loop stopped")
+        for iid in list(self.loopq.pending):
+            self.on_reply(iid, False, None, f"{self.loopq.pending[iid].cmd.name}: the loop stopped")
         if self.writer is not None:
             self.record("stop", None)
         if self.token_file is not None:
