@@ -40,7 +40,7 @@ def hold(path, n: int, half: bool) -> list[socket.socket]:
 @pytest.fixture(scope="module")
 def daemon():
     # the defaults (64 places, 4 reserved), with time-outs short enough to watch
-    d = Daemon(max_clients=64, idle_timeout=5.0, line_timeout=3.0)
+    d = Daemon(max_clients=64, idle_timeout=5.0, line_timeout=3.0, reply_timeout=5.0)
     yield d
     d.stop()
     assert d.proc.returncode == 0, d.logs[-2000:]
@@ -126,21 +126,32 @@ def test_a_half_line_is_closed_with_one_line_after_the_line_timeout(daemon):
 
 
 def test_a_flood_of_requests_does_not_delay_a_stop(daemon):
-    """64 connections pipelining loop commands: a stop still jumps the queue."""
+    """30 connections pipeline 32 moves each, then a disable: the stop goes ahead of the
+    flood, so most of the moves reach a disabled drive and are refused (queued behind them,
+    all 960 would have been applied first)."""
     enable(daemon)
     socks = hold(daemon.sock, 30, half=False)
     try:
-        burst = b"".join(json.dumps({"id": i, "cmd": "faults"}).encode() + b"\n" for i in range(32))
+        burst = b"".join(json.dumps({"id": i, "cmd": "move", "args": {"position": 0.15}}).encode() + b"\n"
+                         for i in range(32))
         for s in socks:
             s.sendall(burst)
         t0 = time.monotonic()
         reply = daemon.request("disable")
         took = time.monotonic() - t0
         assert reply["ok"] and reply["result"]["state"] in ("disabled", "fault"), reply
-        assert took < 1.0, f"disable waited {took:.2f} s behind the flood"
+        applied = 0
+        for s in socks:
+            s.settimeout(60)
+            f = s.makefile("rb")
+            replies = [json.loads(f.readline()) for _ in range(32)]
+            f.close()
+            applied += sum(r["ok"] for r in replies)
     finally:
         for s in socks:
             s.close()
+    assert applied < 480, f"{applied} of 960 moves ran before the disable"
+    assert took < 2.0, f"disable waited {took:.2f} s behind the flood"
 
 
 # --- who is at either end: the socket's directory, squatters, SO_PEERCRED -----------------------
