@@ -265,7 +265,10 @@ def test_the_server_checks_each_peers_credentials_against_the_group():
             s = socket.socket(socket.AF_UNIX)
             s.settimeout(30)  # a loaded PC
             s.connect(str(d.sock))
-            s.sendall(b'{"id": 1, "cmd": "status"}\n')
+            try:
+                s.sendall(b'{"id": 1, "cmd": "status"}\n')
+            except OSError:
+                pass  # refused and closed before we sent: the refusal is still there to read
             return s.makefile("rb").readline().decode()
 
         refused = json.loads(as_nobody(status_as_nobody, gid=1))  # uid nobody, group daemon
