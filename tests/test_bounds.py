@@ -4,6 +4,7 @@ and the sensors, and the stability conditions at the loop period (refused unless
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 import yaml
@@ -88,3 +89,29 @@ def test_reload_refuses_the_impossible_and_warns_on_forced_gains_and_changed_lim
     assert warned["reload_limits_changed"]["changes"] == {"following_error": [0.02, 0.05]}
     assert "k1 dt < 1" in warned["reload_gains_forced"]["reason"]
     assert "k2 dt < 1" in warned["gains_forced"]["reason"]
+
+
+def test_forced_unstable_gains_on_the_daemon_fault_405_with_the_outputs_safe():
+    """The issue's case on a running daemon: `ctl gains mdsc k1=1.0e6` is refused, with --force
+    the drive oscillates and the supervisor latches OSCILLATION (the time bound is asserted in
+    process, tests/test_plausibility.py: here the machine's load sets the pace)."""
+    d = Daemon()
+    try:
+        deadline = time.monotonic() + 10
+        while not d.request("enable")["ok"] and time.monotonic() < deadline:  # the rig may not answer yet
+            time.sleep(0.1)
+        while d.status()["state"] != "enabled" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert d.status()["state"] == "enabled"
+        r = d.request("gains", {"kind": "mdsc", "values": {"k1": 1.0e6}})
+        assert not r["ok"] and "breaks the stability condition k1 dt < 1" in r["error"]
+        assert d.request("gains", {"kind": "mdsc", "values": {"k1": 1.0e6}, "force": True})["ok"]
+        deadline = time.monotonic() + 10
+        while (st := d.status())["state"] == "enabled" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        faults = d.request("faults")["result"]["faults"]
+        assert st["state"] == "fault" and st["fault"] == 405, (st["state"], faults)
+        assert st["rig"]["voltage"] == 0.0
+        assert 302 not in [f["code"] for f in faults]  # before the following-error check's 200 ms
+    finally:
+        d.stop()
