@@ -157,7 +157,7 @@ def dsc_closed_loop(cfg: Config, duration: float, advance: Callable[[np.ndarray,
     ``advance(x, u)`` integrates the plant over one period with u held. Returns x1 per cycle."""
     dt = cfg.loop.period
     n = int(round(duration / dt)) + 1
-    ctrl = DSC(cfg.plant_model.resolved(), cfg.controller.dsc, cfg.controller.limits)
+    ctrl = DSC(cfg.axis.linear(), cfg.controller.dsc, cfg.controller.limits)
     traj, ref = trajectory.parse(TRACK), Reference()
     x = np.zeros(3)
     out = np.empty(n)
@@ -176,7 +176,7 @@ TRACK = "sine:amplitude=0.1,frequency=5"
 
 def bench_solve_ivp(repeats: int) -> dict:
     cfg = replace_path(Config(), "simulator.sensor", SensorParams.ideal())
-    c, dt, dur = cfg.plant_model.resolved(), cfg.loop.period, 1.0
+    c, dt, dur = cfg.axis.linear(), cfg.loop.period, 1.0
     Ac = np.array([[0, 1, 0], [0, 0, 1], [0, -c.C / c.A, -c.B / c.A]])
     bu = np.array([0.0, 0.0, c.K1 / c.A])
     aug = np.zeros((4, 4))

@@ -25,7 +25,7 @@ import numpy as np
 
 from pneuservo.config.typed import spec
 from pneuservo.model import P_ATM, Coefficients, Cylinder
-from pneuservo.plant.sensors import SensorParams
+from pneuservo.plant.sensors import SensorNoise
 
 if TYPE_CHECKING:
     from pneuservo.config.schema import Config
@@ -57,16 +57,13 @@ class LevantParams:
 
 @dataclass(frozen=True)
 class PressureParams:
-    """Tuning of the pressure-aided filter. The cylinder (areas, mass) and, unless given here,
-    the friction come from ``simulator.nonlinear``, the description of the rig."""
+    """Tuning of the pressure-aided filter. The cylinder (areas, mass), the friction and the
+    pressure sensors' scaling come from the axis model (config section ``axis``)."""
 
     q_b: float = spec(1e3, gt=0, unit="(m/s^2)^2/s", doc="intensity of the bias random walk")
     accel_noise: float | None = spec(None, gt=0, unit="m/s^2 RMS",
                                      doc="override of the pressure-derived acceleration noise per sample")
     measurement_noise: float | None = spec(None, gt=0, unit="m RMS", doc=_R_DOC)
-    K_v: float | None = spec(None, ge=0, unit="N s/m", doc="viscous coefficient (default: the rig's)")
-    coulomb: float | None = spec(None, ge=0, unit="N",
-                                 doc="Coulomb friction F_c tanh(x2 / friction_velocity) (default: the rig's)")
     friction_velocity: float = spec(0.02, gt=0, unit="m/s", doc="smoothing of the Coulomb term's sign")
     gate: float = spec(0.0, ge=0, unit="sigma", doc=_GATE_DOC)
 
@@ -75,9 +72,10 @@ class PressureParams:
 class EstimatorParams:
     """Which estimator runs, and every kind's tuning.
 
-    ``auto`` (the default) is ``pressure`` where chamber pressures are measured (the nonlinear
-    simulator, a real rig) and ``kalman`` on the linear simulator, which has none: the best
-    kind on each plant, as tests/test_estimator.py measures.
+    ``auto`` (the default) is ``pressure`` where the axis model says chamber pressures are
+    measured (``axis.pressure_sensors``: a real rig, the nonlinear simulator) and ``kalman``
+    where they are not (the linear simulator has none): the best kind on each plant, as
+    tests/test_estimator.py measures.
     """
 
     kind: EstimatorKind = "auto"
@@ -110,7 +108,7 @@ class Estimator(ABC):
     @classmethod
     @abstractmethod
     def from_config(cls, cfg: "Config") -> "Estimator":
-        """Build from the plant model, loop period, sensors and ``cfg.estimator``."""
+        """Build from the axis model (``cfg.axis``), the loop period and ``cfg.estimator``."""
 
 
 ESTIMATORS: dict[str, type[Estimator]] = {}
@@ -121,7 +119,7 @@ def register(cls: type[Estimator]) -> type[Estimator]:
     return cls
 
 
-def position_noise(sensor: SensorParams, override: float | None = None) -> float:
+def position_noise(sensor: SensorNoise, override: float | None = None) -> float:
     """Position measurement variance [m^2]: quantisation (uniform, step^2/12) plus white noise."""
     if override is not None:
         return override**2
@@ -220,10 +218,10 @@ class KalmanEstimator(SteadyKalman):
     kind = "kalman"
 
     def __init__(self, coeffs: Coefficients, dt: float, params: KalmanParams | None = None,
-                 sensor: SensorParams | None = None) -> None:
+                 sensor: SensorNoise | None = None) -> None:
         p = params or KalmanParams()
         self.c, self.dt, self.params = coeffs, dt, p
-        self.R = position_noise(sensor or SensorParams(), p.measurement_noise)
+        self.R = position_noise(sensor or SensorNoise(), p.measurement_noise)
         a, lam = coeffs.A, coeffs.lam
         Ac = np.array([[0, 1, 0, 0], [0, 0, 1, 0], [0, -coeffs.C / a, -coeffs.B / a, 1], [0, 0, 0, 0]], float)
         Phi, gu, Q = discretise(Ac, np.array([0, 0, lam, 0.0]), np.diag([0.0, 0.0, p.q_a, p.q_d]), dt)
@@ -271,7 +269,7 @@ class KalmanEstimator(SteadyKalman):
 
     @classmethod
     def from_config(cls, cfg: "Config") -> "KalmanEstimator":
-        return cls(cfg.plant_model.resolved(), cfg.loop.period, cfg.estimator.kalman, cfg.simulator.sensor)
+        return cls(cfg.axis.linear(), cfg.loop.period, cfg.estimator.kalman, cfg.axis.sensor)
 
 
 @register
@@ -338,27 +336,29 @@ class PressureEstimator(SteadyKalman):
     needed, so the nonlinear plant's regulator lag causes no bias. The input over a period is
     the mean of the pressure force at both ends (the pressures are continuous); x3 uses the
     pressures read now. Non-finite pressures (none measured, a dropout) hold the last force.
+    The pressures come in calibrated (pneuservo.axis.Calibration, where the readings enter).
     """
 
     kind = "pressure"
 
     def __init__(self, cylinder: Cylinder, K_v: float, coulomb: float, dt: float,
-                 params: PressureParams | None = None, sensor: SensorParams | None = None) -> None:
-        """K_v [N s/m] and coulomb [N] are the rig's; the params' own K_v, coulomb override them."""
+                 params: PressureParams | None = None, sensor: SensorNoise | None = None,
+                 p_atm: float = P_ATM) -> None:
+        """cylinder, K_v [N s/m], coulomb [N], p_atm [Pa] and sensor: the axis model's."""
         p = params or PressureParams()
-        sensor = sensor or SensorParams()
+        sensor = sensor or SensorNoise()
         self.dt, self.params = dt, p
         m = cylinder.mass
-        self.S1m, self.S2m = cylinder.S1 / m, cylinder.S2 / m
-        self.atm = P_ATM * (cylinder.S1 - cylinder.S2) / m
-        self.kv = (K_v if p.K_v is None else p.K_v) / m
-        self.fc = (coulomb if p.coulomb is None else p.coulomb) / m
+        S1m, S2m = self.S1m, self.S2m = cylinder.S1 / m, cylinder.S2 / m
+        self.atm = p_atm * (cylinder.S1 - cylinder.S2) / m
+        self.kv = K_v / m
+        self.fc = coulomb / m
         self.vs = p.friction_velocity
         self.R = position_noise(sensor, p.measurement_noise)
         sa = p.accel_noise
         if sa is None:
             sp2 = sensor.pressure_noise**2 + sensor.pressure_resolution**2 / 12
-            sa = math.sqrt((self.S1m**2 + self.S2m**2) * sp2)
+            sa = math.sqrt((S1m**2 + S2m**2) * sp2)
         # A per-sample acceleration noise sa held over dt is white noise of intensity sa^2 dt.
         Ac = np.array([[0, 1, 0], [0, -self.kv, 1], [0, 0, 0]], float)
         Qc = np.diag([0.0, max(sa * sa * dt, 1e-12), p.q_b])
@@ -405,9 +405,9 @@ class PressureEstimator(SteadyKalman):
 
     @classmethod
     def from_config(cls, cfg: "Config") -> "PressureEstimator":
-        rig = cfg.simulator.nonlinear
-        return cls(rig.cylinder, rig.K_v, rig.coulomb, cfg.loop.period, cfg.estimator.pressure,
-                   cfg.simulator.sensor)
+        axis = cfg.axis
+        return cls(axis.cylinder, axis.K_v, axis.coulomb, cfg.loop.period, cfg.estimator.pressure,
+                   axis.sensor, axis.p_atm)
 
 
 def estimator_kind(cfg: "Config") -> str:
@@ -415,10 +415,9 @@ def estimator_kind(cfg: "Config") -> str:
     kind = cfg.estimator.kind
     if kind != "auto":
         return kind
-    linear_sim = cfg.rig.backend == "sim" and cfg.simulator.plant == "linear"
-    return "kalman" if linear_sim else "pressure"
+    return "pressure" if cfg.axis.pressure_sensors else "kalman"
 
 
 def make_estimator(cfg: "Config") -> Estimator:
-    """The estimator ``cfg.estimator.kind`` names, for the plant model and loop period of cfg."""
+    """The estimator ``cfg.estimator.kind`` names, for the axis model and loop period of cfg."""
     return ESTIMATORS[estimator_kind(cfg)].from_config(cfg)

@@ -46,35 +46,23 @@ class Cylinder:
         return self.dead_volume_1 + self.S1 * x, self.dead_volume_2 + self.S2 * (self.stroke - x)
 
 
-@dataclass(frozen=True)
-class Physical:
-    """Physical parameters from which A, B, C, K1, K2 are derived (eqs 14-16)."""
-
-    cylinder: Cylinder = field(default_factory=Cylinder)
-    K_v: float = spec(40.0, ge=0, unit="N s/m", doc="viscous friction coefficient")
-    p10: float = spec(3e5, gt=0, unit="Pa abs", doc="chamber 1 pressure at the operating point")
-    K_Ca: float = spec(5e-8, gt=0, unit="kg/(s Pa)", doc="flow-pressure coefficient, chamber 1")
-    K_Cb: float = spec(5e-8, gt=0, unit="kg/(s Pa)", doc="flow-pressure coefficient, chamber 2")
-    T0: float = spec(293.0, gt=0, unit="K")
-    R: float = spec(287.0, gt=0, unit="J/(kg K)")
-    k: float = spec(1.4, ge=1.0, le=1.67, doc="ratio of specific heats")
-
-    def coefficients(self) -> "Coefficients":
-        """Derive the model at mid stroke, with control.md's erratum on K2."""
-        cyl = self.cylinder
-        S1 = cyl.S1
-        n = cyl.S2 / S1
-        V10, V20 = cyl.volumes(cyl.stroke / 2)
-        r = V20 / V10
-        RTk = self.R * self.T0 * self.k
-        return Coefficients(
-            A=cyl.mass * V10 * r,
-            B=self.K_Ca * RTk * cyl.mass * r + self.K_v * V10 * r,
-            C=S1**2 * self.p10 * self.k * (r + n) + self.K_Ca * self.K_v * RTk * r,  # eq 14
-            K1=S1 * RTk * (self.K_Cb + self.K_Ca * r),  # eq 15
-            # Erratum: eq 16 prints R T0 k r, which lacks the flow coefficient.
-            K2=self.K_Ca * RTk * r,
-        )
+def paper_coefficients(cyl: Cylinder, K_v: float, p10: float, K_Ca: float, K_Cb: float,
+                       T0: float, R: float, k: float) -> "Coefficients":
+    """A, B, C, K1, K2 at mid stroke from physical parameters (eqs 14-16), with control.md's
+    erratum on K2. The parameters are the axis model's (pneuservo.axis.AxisModel.linear)."""
+    S1 = cyl.S1
+    n = cyl.S2 / S1
+    V10, V20 = cyl.volumes(cyl.stroke / 2)
+    r = V20 / V10
+    RTk = R * T0 * k
+    return Coefficients(
+        A=cyl.mass * V10 * r,
+        B=K_Ca * RTk * cyl.mass * r + K_v * V10 * r,
+        C=S1**2 * p10 * k * (r + n) + K_Ca * K_v * RTk * r,  # eq 14
+        K1=S1 * RTk * (K_Cb + K_Ca * r),  # eq 15
+        # Erratum: eq 16 prints R T0 k r, which lacks the flow coefficient.
+        K2=K_Ca * RTk * r,
+    )
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 
+from hal.devices import PositionSensor, PressureSensor
 from hal.messages import Valve
 from pneuservo.actuation import Holding, ValveSelector
 from pneuservo.config.schema import Config
@@ -56,6 +57,8 @@ class Scenario:
     def configure(self, cfg: Config) -> Config:
         """The config this scenario runs on: plant fidelity, sensor noise, controller kind."""
         cfg = replace_path(cfg, "simulator.plant", self.plant)
+        if self.plant == "linear":  # the linear plant measures no pressure, and the axis says so
+            cfg = replace_path(cfg, "axis.pressure_sensors", False)
         cfg = replace_path(cfg, "controller.kind", self.controller)
         if self.noise is not None:
             cfg = replace_path(cfg, "simulator.sensor.noise", float(self.noise))
@@ -98,6 +101,7 @@ def run(cfg: Config, scenario: Scenario) -> Run:
     valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell) if scenario.plant == "nonlinear" else None
     holding = Holding(vc.hold_band, cfg.drive.dwell)
     est = make_estimator(cfg) if scenario.feedback == "estimated" else None
+    pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)  # the HAL's conversion
     ref_traj = trajectory.parse(scenario.trajectory)
     dist = trajectory.parse(scenario.disturbance) if scenario.disturbance else None
 
@@ -111,14 +115,15 @@ def run(cfg: Config, scenario: Scenario) -> Run:
         ref_traj.sample_into(t, ref)
         Fw = dist.sample_into(t, dref).x if dist is not None else 0.0
         m = plant.measure()
-        y = m.x - x0
+        y = pos.convert(m.x) - x0
+        p1, p2 = prs.convert(m.p1), prs.convert(m.p2)
         xt, v, a = plant.states
         if est is None:
             x1, x2, x3 = y, v, a
         else:
             if k == 0:
                 est.reset(y, 0.0)
-            x1, x2, x3 = est.update(dt, y, u, m.p1, m.p2)
+            x1, x2, x3 = est.update(dt, y, u, p1, p2)
         if k == 0:
             ctrl.reset(x1, x2, x3, ref, 0.0)
         u = ctrl.update(t, dt, x1, x2, x3, ref)
@@ -128,7 +133,7 @@ def run(cfg: Config, scenario: Scenario) -> Run:
             u = valve.apply(u, dt, hold)
             ctrl.applied(u)
             side = 1.0 if valve.valve == Valve.A else -1.0
-        row = (t, ref.x, y, u, ref.x - y, xt - x0, v, a, x1, x2, x3, Fw, m.p1, m.p2, side)
+        row = (t, ref.x, y, u, ref.x - y, xt - x0, v, a, x1, x2, x3, Fw, p1, p2, side)
         for name, value in zip(COLUMNS, row):
             out[name][k] = value
         s = ctrl.signals()

@@ -139,7 +139,7 @@ def test_estimators_step_for_step_with_gate_lag_and_dropouts():
     outlier (rejected), a real jump held longer than Gate.GIVE_UP (believed again), a dropout."""
     dt, n = 1e-3, 300
     sensor = SensorParams(noise=1e-5, resolution=1e-5)
-    base = Config().plant_model.resolved()
+    base = Config().axis.linear()
     models = [base, base.scaled(K1=0.7, B=1.2), base.scaled(C=1.5)]
     k = np.arange(n)
     y = np.stack([0.01 * np.sin(2 * np.pi * (1 + i) * k * dt) for i in range(3)], axis=1)

@@ -17,23 +17,25 @@ REPO = Path(__file__).resolve().parent.parent
 # (name, YAML text, text the one-line error must contain)
 MALFORMED = [
     ("unknown-section", "controler: {kind: dsc}\n", "controler: unknown key (did you mean 'controller'?)"),
-    ("misspelt-nested", "plant_model:\n  physical:\n    cylinder: {bor: 0.03}\n",
-     "plant_model.physical.cylinder.bor: unknown key (did you mean 'bore'?)"),
-    ("negative-mass", "plant_model:\n  physical:\n    cylinder: {mass: -1}\n", "plant_model.physical.cylinder.mass: must be > 0"),
-    ("rod-bigger-than-bore", "plant_model:\n  physical:\n    cylinder: {bore: 0.02, rod: 0.025}\n",
-     "plant_model.physical.cylinder.rod: rod diameter"),
+    ("misspelt-nested", "axis:\n  cylinder: {bor: 0.03}\n",
+     "axis.cylinder.bor: unknown key (did you mean 'bore'?)"),
+    ("negative-mass", "axis:\n  cylinder: {mass: -1}\n", "axis.cylinder.mass: must be > 0"),
+    ("rod-bigger-than-bore", "axis:\n  cylinder: {bore: 0.02, rod: 0.025}\n",
+     "axis.cylinder.rod: rod diameter"),
     ("zero-stroke", "simulator:\n  nonlinear:\n    cylinder: {stroke: 0}\n", "simulator.nonlinear.cylinder.stroke: must be > 0"),
     ("tau-below-two-periods", "controller:\n  dsc: {tau2: 0.0015}\n", "controller.dsc.tau2: filter time constant"),
     ("gain-not-a-number", "controller:\n  dsc: {k1: fast}\n", "controller.dsc.k1: must be a number, got 'fast'"),
     ("gain-is-bool", "controller:\n  mdsc: {k3: true}\n", "controller.mdsc.k3: must be a number, got True"),
     ("gain-is-nan", "controller:\n  dsc: {k2: .nan}\n", "controller.dsc.k2: must be finite"),
     ("unknown-controller", "controller: {kind: dcs}\n", "controller.kind: must be one of pid, dsc, mdsc, ffopid, got 'dcs' (did you mean 'dsc'?)"),
-    ("both-model-forms", "plant_model:\n  coefficients: {A: 1e-4, B: 1e-2, C: 0.6, K1: 9e-6, K2: 5e-3}\n  physical: {}\n",
-     "plant_model.physical: give either coefficients or physical"),
-    ("negative-coefficient", "plant_model:\n  coefficients: {A: -1e-4, B: 1e-2, C: 0.6, K1: 9e-6, K2: 5e-3}\n",
-     "plant_model.coefficients.A: must be > 0"),
-    ("missing-coefficient", "plant_model:\n  coefficients: {A: 1e-4, B: 1e-2, C: 0.6, K2: 5e-3}\n",
-     "plant_model.coefficients.K1: missing required key"),
+    ("old-plant-model", "plant_model:\n  coefficients: {A: 1e-4, B: 1e-2, C: 0.6, K1: 9e-6, K2: 5e-3}\n",
+     "plant_model: moved to axis"),
+    ("old-estimator-friction", "estimator:\n  pressure: {coulomb: 16}\n", "estimator.pressure.coulomb: moved to axis.coulomb"),
+    ("negative-coefficient", "axis:\n  coefficients: {A: -1e-4, B: 1e-2, C: 0.6, K1: 9e-6, K2: 5e-3}\n",
+     "axis.coefficients.A: must be > 0"),
+    ("missing-coefficient", "axis:\n  coefficients: {A: 1e-4, B: 1e-2, C: 0.6, K2: 5e-3}\n",
+     "axis.coefficients.K1: missing required key"),
+    ("axis-friction", "axis: {coulomb: 20, breakaway: 12}\n", "axis.breakaway: breakaway force 12.0 N must be >= coulomb"),
     ("yaml-syntax", "controller: {kind: dsc\n", "invalid YAML"),
     ("top-level-list", "- controller\n", "top level must be a mapping"),
     ("section-not-mapping", "controller: 3\n", "controller: must be a mapping, got int"),
@@ -43,7 +45,7 @@ MALFORMED = [
     ("beta-range", "controller:\n  mdsc: {beta_range: [2.0, 1.0]}\n", "controller.mdsc.beta_range: must be 0 < min < max"),
     ("delay-not-integer", "simulator:\n  sensor: {delay: 1.5}\n", "simulator.sensor.delay: must be an integer"),
     ("unknown-plant", "simulator: {plant: hybrid}\n", "simulator.plant: must be one of linear, nonlinear"),
-    ("negative-viscous", "plant_model:\n  physical: {K_v: -3}\n", "plant_model.physical.K_v: must be >= 0"),
+    ("negative-viscous", "axis: {K_v: -3}\n", "axis.K_v: must be >= 0"),
 ]
 
 
@@ -75,7 +77,7 @@ def test_missing_file_and_bad_override(tmp_path, capsys):
 
 def test_defaults_derive_the_worked_model():
     cfg = config.load()
-    c = cfg.plant_model.resolved()
+    c = cfg.axis.linear()
     # control.md section 2's worked default.
     for name, value in dict(A=1.087e-4, B=9.44e-3, C=0.672, K1=8.83e-6, K2=5.09e-3).items():
         assert getattr(c, name) == pytest.approx(value, rel=2e-3), name
@@ -88,7 +90,7 @@ def test_paper_config_and_overrides():
     assert cfg.simulator.plant == "linear"
     assert cfg.controller.dsc.k1 == 150.0
     assert cfg.simulator.seed == 3
-    assert cfg.plant_model.coefficients is not None
+    assert cfg.axis.coefficients is not None
 
 
 def test_override_never_half_applies():

@@ -15,10 +15,11 @@ import pytest
 from pneuservo import config, metrics, sim
 from pneuservo.control.base import Controller, OutputLimits, Reference
 from pneuservo.control.dsc import DSC, DSCGains, filter_step
-from pneuservo.model import Coefficients, Physical
+from pneuservo.axis import AxisModel
+from pneuservo.model import Coefficients
 from pneuservo.plant.linear import LinearPlant
 
-COEFFS = Physical().coefficients()
+COEFFS = AxisModel().linear()
 DT = 1e-3
 LIMITS = OutputLimits()
 

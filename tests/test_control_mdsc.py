@@ -165,7 +165,7 @@ def test_make_controller_builds_each_kind_from_the_config():
     pid = make_controller(cfg, "pid")
     assert isinstance(pid, PID) and pid.gains == cfg.controller.pid and pid.limits == cfg.controller.limits
     ctrl = make_controller(cfg, "mdsc")
-    assert ctrl.beta == pytest.approx(cfg.plant_model.resolved().A / cfg.plant_model.resolved().K1)
+    assert ctrl.beta == pytest.approx(cfg.axis.linear().A / cfg.axis.linear().K1)
     with pytest.raises(ValueError, match="unknown controller kind 'lqr'"):
         make_controller(cfg, "lqr")
 

@@ -258,7 +258,7 @@ class NaNDSC(DSC):
 def test_nan_from_the_controller_gives_safe_output_in_the_same_cycle(bench):
     b = bench()
     good = b.drive.controllers["dsc"]
-    b.drive.controllers["dsc"] = NaNDSC(good.coeffs if hasattr(good, "coeffs") else b.cfg.plant_model.resolved(),
+    b.drive.controllers["dsc"] = NaNDSC(good.coeffs if hasattr(good, "coeffs") else b.cfg.axis.linear(),
                                         good.gains, good.limits)
     b.cmd("controller", kind="dsc")
     b.enabled(settle=0)
@@ -410,7 +410,7 @@ class RaisingDSC(DSC):
 def test_an_exception_in_the_update_is_an_internal_fault_not_a_crash(bench):
     b = bench().enabled()
     ctrl = b.drive.controllers["dsc"]
-    b.drive.controllers["dsc"] = RaisingDSC(b.cfg.plant_model.resolved(), ctrl.gains, ctrl.limits)
+    b.drive.controllers["dsc"] = RaisingDSC(b.cfg.axis.linear(), ctrl.gains, ctrl.limits)
     b.cmd("controller", kind="dsc")
     out = b.run(1)
     assert out.state is S.FAULT and not out.active and out.fault == F.INTERNAL

@@ -23,13 +23,14 @@ from pneuservo.estimator import (
     ESTIMATORS, EstimatorParams, KalmanEstimator, KalmanParams, LevantEstimator, LevantParams,
     PressureEstimator, PressureParams, discretise, estimator_kind, make_estimator,
 )
-from pneuservo.model import P_ATM, Cylinder, Physical
+from pneuservo.axis import AxisModel
+from pneuservo.model import P_ATM, Cylinder
 from pneuservo.plant.linear import LinearPlant
 from pneuservo.plant.nonlinear import NonlinearParams, NonlinearPlant
 from pneuservo.plant.sensors import PressureSensor, SensorParams
 
 DT = 1e-3
-COEFFS = Physical().coefficients()
+COEFFS = AxisModel().linear()
 SENSOR = SensorParams(resolution=10e-6, noise=5e-6)
 CYL = Cylinder()
 K_V = 40.0
@@ -351,7 +352,8 @@ def test_config_errors_name_the_key():
 
 def test_make_estimator_picks_the_kind():
     cfg = Config()
-    linear = dataclasses.replace(cfg, simulator=dataclasses.replace(cfg.simulator, plant="linear"))
+    # An axis without pressure sensors (as the linear simulator is) gets the position-only filter.
+    linear = dataclasses.replace(cfg, axis=dataclasses.replace(cfg.axis, pressure_sensors=False))
     assert isinstance(make_estimator(linear), KalmanEstimator)
     assert isinstance(make_estimator(cfg), PressureEstimator)
     for kind, cls in ESTIMATORS.items():
@@ -360,5 +362,5 @@ def test_make_estimator_picks_the_kind():
         assert type(est) is cls and est.kind == kind
         est.reset(0.0)
         assert all(math.isfinite(v) for v in est.update(DT, 1e-5, 1e4))
-    # the measurement variance comes from the configured sensor
+    # the measurement variance comes from the sensor the axis model believes
     assert make_estimator(linear).R == pytest.approx(10e-6**2 / 12 + 5e-6**2)

@@ -16,7 +16,7 @@ from pneuservo.config.typed import BuildError, build
 from pneuservo.control.base import OutputLimits, Reference
 from pneuservo.control.ffopid import FFOPID, KD_RULES, KI_RULES, KP_RULES, LEVELS, FFOPIDGains, fuzzy_factor, rule_table
 from pneuservo.control.oustaloup import FractionalOperator, oustaloup_zpk
-from pneuservo.model import Physical
+from pneuservo.axis import AxisModel
 from pneuservo.plant.linear import LinearPlant
 from pneuservo.plant.sensors import SensorParams
 from pneuservo.trajectory import parse
@@ -126,7 +126,7 @@ def test_gains_config_refusal_names_the_key() -> None:
 
 def run(spec: str, gains: FFOPIDGains | None = None, T: float = 1.0, sensor: SensorParams | None = None):
     """RMS tracking error [m] and the command history of FFOPID on the default linear plant."""
-    plant = LinearPlant(Physical().coefficients(), DT, sensor=sensor)
+    plant = LinearPlant(AxisModel().linear(), DT, sensor=sensor)
     plant.reset(0.0)
     ctrl = FFOPID(gains or FFOPIDGains(), OutputLimits(), DT)
     traj = parse(spec)
@@ -173,7 +173,7 @@ def test_no_nan_and_tracks_with_sensor_noise() -> None:
 
 
 def _plant_at_mid_run(T: float = 0.5):
-    plant = LinearPlant(Physical().coefficients(), DT)
+    plant = LinearPlant(AxisModel().linear(), DT)
     plant.reset(0.0)
     traj = parse("sine:amplitude=0.1,frequency=2")
     ctrl = FFOPID(FFOPIDGains(), OutputLimits(), DT)

@@ -39,7 +39,7 @@ def test_margins_of_a_third_order_loop():
 def test_default_pid_loop_has_the_robustness_it_was_tuned_for():
     """pid.py's defaults were chosen under |S| <= 2 with the half-sample hold delay."""
     cfg = config.load()
-    c = cfg.plant_model.resolved()
+    c = cfg.axis.linear()
     _, res = fr.report(c, {"pid": cfg.controller.pid, "dsc": cfg.controller.dsc}, cfg.loop.period)
     assert 1.7 < res["pid"].peak_sensitivity <= 2.05
     assert res["pid"].phase_margin > 30 and res["pid"].gain_margin > 6
@@ -59,7 +59,7 @@ def test_dsc_linearisation_predicts_the_simulated_loop():
     keep = d["t"] >= 1.0  # whole periods after the transient
     t, x = d["t"][keep], d["x_true"][keep]
     measured = 2 * abs(np.mean(x * np.exp(-2j * math.pi * f0 * t)))
-    c = cfg.plant_model.resolved()
+    c = cfg.axis.linear()
     f = np.array([f0])
     L = fr.loops(c, {"dsc": cfg.controller.dsc}, cfg.loop.period, f)["dsc"]
     G_F = c.K2 / c.K1 * fr.plant_response(c, f)
@@ -74,7 +74,7 @@ def test_etfe_matches_the_plant_in_the_excited_band():
     assert data.method.startswith("P_rx")
     band = data.coherence > 0.8
     assert band.sum() > 20 and data.f[band].max() <= 25.5
-    model = fr.plant_response(cfg.plant_model.resolved(), data.f[band])
+    model = fr.plant_response(cfg.axis.linear(), data.f[band])
     err_db = np.abs(20 * np.log10(np.abs(data.G[band] / model)))
     assert np.median(err_db) < 0.5
 

@@ -15,7 +15,6 @@ from pneuservo.cli.main import main as cli
 from pneuservo.commission import frequency as fr
 from pneuservo.commission import identify as idm
 from pneuservo.commission.excitation import Excitation, record
-from pneuservo.config.schema import PlantModel
 from pneuservo.config.typed import build
 from pneuservo.errors import CommandError
 from pneuservo.plant.linearize import linearise
@@ -41,7 +40,7 @@ def linear_run():
 
 def test_linear_plant_ratios_within_5_percent(linear_run):
     cfg, run = linear_run
-    prior = cfg.plant_model.resolved()
+    prior = cfg.axis.linear()
     truth = prior.scaled(**TRUE)
     fit = idm.identify(idm.from_columns(run.data, "sim"), prior)
     err = ratios(fit.coefficients) / ratios(truth) - 1.0
@@ -60,7 +59,7 @@ def test_known_force_makes_K2_identifiable():
     cfg = mismatched(K2=1.5)
     exc = Excitation(duration=8.0, disturbance="sine:amplitude=10,frequency=1.3,offset=5")
     run = record(cfg, exc, noise=5e-6, seed=1)
-    prior = cfg.plant_model.resolved()
+    prior = cfg.axis.linear()
     fit = idm.identify(idm.from_columns(run.data, "sim"), prior)
     assert fit.kap is not None
     assert fit.coefficients.K2 / (prior.K2 * 1.5) == pytest.approx(1.0, abs=0.1)
@@ -94,7 +93,7 @@ def test_csv_roundtrip_and_refusals(tmp_path, linear_run):
     with pytest.raises(ValueError, match="missing column"):
         idm.load_recording(str(bad))
     with pytest.raises(ValueError, match="u is constant"):
-        idm.identify(idm.Recording(rec.t, np.zeros_like(rec.u), rec.x), config.load().plant_model.resolved())
+        idm.identify(idm.Recording(rec.t, np.zeros_like(rec.u), rec.x), config.load().axis.linear())
 
 
 def test_multisine_derivatives_peak_and_stroke():
@@ -112,16 +111,22 @@ def test_multisine_derivatives_peak_and_stroke():
         Excitation(amplitude=0.14).check_stroke(0.3)
 
 
-def test_cli_writes_a_loadable_plant_model(tmp_path, capsys):
+def test_cli_writes_an_axis_file_that_fills_the_axis_model(tmp_path, capsys):
     out = tmp_path / "model.yaml"
     rc = cli(["identify", "--set", "simulator.linear.mismatch.K1=0.8", "--simulate", "linear", "--duration", "4",
               "--noise", "5e-6", "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "NRMSE" in text and "Ljung-Box" in text and "phase margin" in text
-    pm = build(PlantModel, yaml.safe_load(out.read_text())["plant_model"])
-    prior = config.load().plant_model.resolved()
-    assert pm.coefficients.K1 / (0.8 * prior.K1) == pytest.approx(1.0, abs=0.05)
+    assert set(yaml.safe_load(out.read_text())) == {"axis"}
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(f"axis: {{file: {out.name}, K_v: 41.0}}\n")  # relative to the config file
+    cfg = config.load(rig)
+    prior = config.load().axis.linear()
+    assert cfg.axis.linear().K1 / (0.8 * prior.K1) == pytest.approx(1.0, abs=0.05)
+    assert cfg.axis.K_v == 41.0 and cfg.axis.file == str(out)
+    assert cli(["check-config", str(rig)]) == 0
+    assert f"filled from {out}" in capsys.readouterr().out
 
 
 def test_nonlinear_small_signal_ratios_depend_on_velocity():
@@ -146,7 +151,7 @@ def test_rig_excitation_run_through_the_daemon_loop(tmp_path, capsys):
 def test_frequency_method_recovers_the_linear_plant():
     cfg = mismatched()
     run = record(cfg, Excitation(duration=10.0), noise=5e-6)
-    prior = cfg.plant_model.resolved()
+    prior = cfg.axis.linear()
     fit = fr.identify_frequency(idm.from_columns(run.data, "sim"), prior, lag=False)
     err = ratios(fit.coefficients) / ratios(prior.scaled(**TRUE)) - 1.0
     assert np.all(np.abs(err) < 0.05), err  # ~1 %: exp(-s dt/2) stands in for the ZOH
@@ -157,13 +162,13 @@ def test_nonlinear_plant_recovers_its_mid_stroke_linearisation_within_15_percent
     linearisation describes), the frequency-domain fit with an actuator lag lands within 15 %."""
     cfg = config.load()
     run = record(cfg, Excitation(amplitude=0.12, duration=10.0), plant="nonlinear", noise=5e-6)
-    fit = fr.identify_frequency(idm.from_columns(run.data, "sim"), cfg.plant_model.resolved())
+    fit = fr.identify_frequency(idm.from_columns(run.data, "sim"), cfg.axis.linear())
     target = ratios(linearise(cfg.simulator.nonlinear).coefficients)
     err = ratios(fit.coefficients) / target - 1.0
     assert np.all(np.abs(err) < 0.15), err
     assert 0.0 < fit.tau_r < 0.05
     # The time-domain fit on the same record does not get there (module docstring, docs/commissioning.md).
-    td = idm.identify(idm.from_columns(run.data, "sim"), cfg.plant_model.resolved())
+    td = idm.identify(idm.from_columns(run.data, "sim"), cfg.axis.linear())
     assert np.max(np.abs(ratios(td.coefficients) / target - 1.0)) > 0.15
 
 

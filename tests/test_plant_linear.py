@@ -11,7 +11,8 @@ from scipy.linalg import expm
 
 from pneuservo.config.schema import Config
 from pneuservo.config.typed import build
-from pneuservo.model import Coefficients, Physical
+from pneuservo.axis import AxisModel
+from pneuservo.model import Coefficients
 from pneuservo.plant import make_plant
 from pneuservo.plant.linear import LinearPlant
 from pneuservo.plant.nonlinear import NonlinearPlant
@@ -40,7 +41,7 @@ def simulate(plant: LinearPlant, u: float, Fw: float, n: int) -> np.ndarray:
 
 @pytest.mark.parametrize("substeps", [1, 4])
 def test_rk4_matches_the_analytic_step_response(substeps: int) -> None:
-    c = Physical().coefficients()
+    c = AxisModel().linear()
     u = 1e5
     n = 300
     sim = simulate(LinearPlant(c, DT, substeps=substeps), u, 0.0, n)
@@ -52,7 +53,7 @@ def test_rk4_matches_the_analytic_step_response(substeps: int) -> None:
 
 
 def test_velocity_settles_to_K1_u_over_C() -> None:
-    c = Physical().coefficients()
+    c = AxisModel().linear()
     plant = LinearPlant(c, DT)
     u = -2e5
     simulate(plant, u, 0.0, 1000)
@@ -65,7 +66,7 @@ def test_velocity_settles_to_K1_u_over_C() -> None:
 
 
 def test_disturbance_takes_the_K2_path() -> None:
-    c = Physical().coefficients()
+    c = AxisModel().linear()
     Fw = 5.0
     n = 1000
     sim = simulate(LinearPlant(c, DT), 0.0, Fw, n)
@@ -78,7 +79,7 @@ def test_disturbance_takes_the_K2_path() -> None:
 
 
 def test_reset_and_measure() -> None:
-    plant = LinearPlant(Physical().coefficients(), DT, SensorParams(resolution=1e-5, noise=0.0))
+    plant = LinearPlant(AxisModel().linear(), DT, SensorParams(resolution=1e-5, noise=0.0))
     plant.step(1e5)
     plant.reset(0.0123432)
     assert plant.states == (0.0123432, 0.0, 0.0)
@@ -92,7 +93,7 @@ def test_make_plant_linear_applies_the_mismatch() -> None:
                                        "linear": {"substeps": 2, "mismatch": {"K1": 0.6, "C": 1.5}}}})
     plant = make_plant(cfg)
     assert isinstance(plant, LinearPlant)
-    model = cfg.plant_model.resolved()
+    model = cfg.axis.linear()
     assert plant.c.K1 == pytest.approx(0.6 * model.K1)
     assert plant.c.C == pytest.approx(1.5 * model.C)
     assert plant.c.A == model.A

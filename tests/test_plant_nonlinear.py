@@ -9,7 +9,8 @@ import pytest
 
 from hal.messages import Valve
 from pneuservo.config.typed import BuildError, build
-from pneuservo.model import P_ATM, Physical
+from pneuservo.axis import AxisModel
+from pneuservo.model import P_ATM
 from pneuservo.plant.linearize import V0_DEFAULT, linearise, mid_stroke_linearisation, operating_point
 from pneuservo.plant.nonlinear import NonlinearParams, NonlinearPlant, orifice
 from pneuservo.plant.sensors import SensorParams
@@ -214,7 +215,7 @@ def test_halving_the_substep_changes_the_trajectory_little() -> None:
 
 def test_linearisation_near_the_worked_default() -> None:
     lin = mid_stroke_linearisation(P)
-    ref = Physical().coefficients()
+    ref = AxisModel().linear()
     assert lin.A == pytest.approx(ref.A, rel=1e-12)  # normalised to the paper's m V10 r
     errs = {k: (getattr(lin, k) / lin.A) / (getattr(ref, k) / ref.A) - 1 for k in ("K1", "B", "C", "K2")}
     print(f"relative errors at v0 = {V0_DEFAULT} m/s: "

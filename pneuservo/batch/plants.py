@@ -88,6 +88,8 @@ class SensorBatch:
             np.ascontiguousarray(np.stack([d[i][skip:] for d in draws], axis=1)) for i in range(4))
         self.has_outliers = any(p.outlier_rate > 0 for p in params)
         self.resolution = stack(params, "resolution")
+        self.x_gain, self.x_off = stack(params, "position_gain"), stack(params, "position_offset")
+        self.p_gain, self.p_off = stack(params, "pressure_gain"), stack(params, "pressure_offset")
         self.p_resolution = stack(params, "pressure_resolution")
         self.delay = np.array([p.delay for p in params], dtype=np.intp)
         n = len(params)
@@ -106,7 +108,7 @@ class SensorBatch:
 
     def _sample(self, x: np.ndarray) -> None:
         j = self.j
-        y = x + self.noise[j]
+        y = self.x_gain * x + self.x_off + self.noise[j]
         if self.has_outliers:
             y = y + self.outlier[j]
         q = quantise(y, self.resolution)
@@ -118,8 +120,8 @@ class SensorBatch:
 
     def pressures(self, p1: np.ndarray, p2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         j = self.j
-        return (quantise(p1 + self.p1_noise[j], self.p_resolution),
-                quantise(p2 + self.p2_noise[j], self.p_resolution))
+        return (quantise(self.p_gain * p1 + self.p_off + self.p1_noise[j], self.p_resolution),
+                quantise(self.p_gain * p2 + self.p_off + self.p2_noise[j], self.p_resolution))
 
 
 class LinearBatch:

@@ -27,7 +27,7 @@ from pneuservo.actuation import ValveSelectorBatch
 from pneuservo.batch.controllers import make_batch_controller
 from pneuservo.batch.estimators import make_batch_estimator
 from pneuservo.batch.metrics import BatchMetrics, compute
-from pneuservo.batch.plants import LinearBatch, NonlinearBatch, SensorBatch
+from pneuservo.batch.plants import LinearBatch, NonlinearBatch, SensorBatch, stack
 from pneuservo.config.schema import Config
 from pneuservo.config.typed import BuildError, Invalid, convert
 from pneuservo.control.base import Reference
@@ -192,7 +192,7 @@ def _plant(scen: list[Scenario], cfgs: list[Config], n_samples: int) -> LinearBa
         subs = {c.simulator.linear.substeps for c in cfgs}
         if len(subs) != 1:
             raise ValueError(f"simulator.linear.substeps must be the same in every column, got {sorted(subs)}")
-        coeffs = [c.plant_model.resolved().scaled(**dataclasses.asdict(c.simulator.linear.mismatch)) for c in cfgs]
+        coeffs = [c.axis.linear().scaled(**dataclasses.asdict(c.simulator.linear.mismatch)) for c in cfgs]
         return LinearBatch(coeffs, dt, subs.pop(), SensorBatch(sensors, seeds, n_samples, pressure=False))
     return NonlinearBatch([c.simulator.nonlinear for c in cfgs], dt, [c.rig.valve.hysteresis for c in cfgs],
                           SensorBatch(sensors, seeds, n_samples, pressure=True, skip=1))
@@ -223,7 +223,7 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
     plant.reset()
     x0 = plant.x_start
     kind = s0.controller
-    coeffs = _cached(lambda c: c.plant_model, lambda c: c.plant_model.resolved(), cfgs)
+    coeffs = _cached(lambda c: c.axis, lambda c: c.axis.linear(), cfgs)
     ctrl = make_batch_controller(kind, coeffs, [c.controller.gains(kind) for c in cfgs],
                                  [c.controller.limits for c in cfgs], dt)
     if hasattr(ctrl, "origin"):
@@ -236,15 +236,16 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
     est = None
     if s0.feedback == "estimated":
         ekind = estimator_kind(cfgs[0])
-        # The rig's Coulomb force is an input of the pressure filter, not part of its design:
-        # columns that differ only in it share one design (a Riccati solve costs milliseconds).
-        ests = _cached(lambda c: (c.plant_model, c.loop, c.estimator, c.simulator.sensor,
-                                  c.simulator.nonlinear.cylinder, c.simulator.nonlinear.K_v), make_estimator, cfgs)
+        # The axis model's Coulomb force is an input of the pressure filter, not part of its
+        # design: columns that differ only in it share one design (a Riccati solve costs ms).
+        ests = _cached(lambda c: (dataclasses.replace(c.axis, coulomb=0.0, breakaway=0.0), c.loop, c.estimator),
+                       make_estimator, cfgs)
         est = make_batch_estimator(ekind, ests)
         if ekind == "pressure":  # PressureEstimator.__init__'s fc, per column
-            est.fc = np.array([(c.simulator.nonlinear.coulomb if c.estimator.pressure.coulomb is None
-                                else c.estimator.pressure.coulomb) / c.simulator.nonlinear.cylinder.mass
-                               for c in cfgs])
+            est.fc = np.array([c.axis.coulomb / c.axis.cylinder.mass for c in cfgs])
+    # The HAL's conversion of the readings (rig.position, rig.pressure), per column.
+    x_scale, x_off = stack([c.rig.position for c in cfgs], "scale"), stack([c.rig.position for c in cfgs], "offset")
+    p_scale, p_off = stack([c.rig.pressure for c in cfgs], "scale"), stack([c.rig.pressure for c in cfgs], "offset")
 
     per_step = [name for name in record if name not in ("t", "x_ref", "e", "Fw")]
     need_x = "e" in record or "x" in per_step
@@ -255,7 +256,9 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
     for k in range(n_steps):
         xr, vr, Fw = x_ref[k], v_ref[k], Fw_all[k]
         ym, p1, p2 = plant.measure()
-        y = ym - x0
+        y = x_scale * ym + x_off - x0
+        if p1 is not None:
+            p1, p2 = p_scale * p1 + p_off, p_scale * p2 + p_off
         if est is None:
             _, x2, x3 = plant.states
             x1 = y

@@ -18,7 +18,7 @@ from pneuservo.errors import CommandError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("recording", nargs="?", help="CSV or daemon recording for the empirical transfer function")
-    p.add_argument("--model", metavar="FILE.yaml", help="a plant_model section (default: the config's)")
+    p.add_argument("--model", metavar="FILE.yaml", help="an axis file (axis: {...}, what identify --out writes) over the config's axis model")
     p.add_argument("--png", metavar="FILE.png", help="write the plot here")
 
 
@@ -30,7 +30,7 @@ def main(args: argparse.Namespace) -> int:
             data = frequency.etfe(identify.load_recording(args.recording))
         except (OSError, ValueError) as exc:
             raise CommandError(str(exc).splitlines()[0]) from None
-    c = cfg.plant_model.resolved()
+    c = cfg.axis.linear()
     gains = {k: cfg.controller.gains(k) for k in ("pid", "dsc", "mdsc")}
     lines, _ = frequency.report(c, gains, cfg.loop.period, data)
     print("\n".join(lines))

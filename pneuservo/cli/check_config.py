@@ -27,8 +27,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     overrides = [*args.overrides, *(["controller.force=true"] if args.force else [])]
     cfg = config_mod.load(args.file, overrides)
-    c = cfg.plant_model.resolved()
-    source = "coefficients" if cfg.plant_model.coefficients is not None else "physical parameters"
+    c = cfg.axis.linear()
+    source = "axis.coefficients" if cfg.axis.coefficients is not None else "the axis model, eqs 14-16"
+    if cfg.axis.file:
+        source += f", filled from {cfg.axis.file}"
     print(f"{args.file or config_mod.DEFAULT_CONFIG}: valid")
     print(f"plant model (from {source}): x = K1/(A s^3 + B s^2 + C s) u - K2/(A s^3 + B s^2 + C s) Fw")
     print(f"  A  = {c.A:.4g}   B = {c.B:.4g}   C = {c.C:.4g}   K1 = {c.K1:.4g}   K2 = {c.K2:.4g}")

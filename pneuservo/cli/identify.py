@@ -4,7 +4,9 @@ RECORDING is a `pneuservo simulate` CSV (t,x_ref,x,u[,Fw]) or a daemon recording
 --simulate instead, the excitation run is played on the offline simulator first (a multisine
 reference under the PID, inside the stroke) and can be saved with --record; with --rig it is
 played on the configured rig by the daemon's loop and recorded to --record. --out writes
-a YAML file with the identified plant_model section (never the live config).
+an axis file, the config fragment axis: {...} with the identified coefficients (and the
+regulator lag the frequency fit finds), never the live config: name it in a config as
+axis.file, or pass it to tune/bode --model.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="time: output error on u -> x (default; exact for a linear axis); frequency: fit to the "
                         "closed-loop ETFE with an actuator lag (the nonlinear rig, at a large --amplitude)")
     p.add_argument("--no-lag", action="store_true", help="with --method frequency: fit no actuator lag")
-    p.add_argument("--out", metavar="FILE.yaml", help="write the plant_model section here")
+    p.add_argument("--out", metavar="FILE.yaml", help="write an axis file (axis: {coefficients, regulator_tau}) here")
     p.add_argument("--bode", metavar="FILE.png", help="Bode plot: model vs ETFE, and the loops")
 
 
@@ -80,7 +82,7 @@ def main(args: argparse.Namespace) -> int:
             rec = identify.load_recording(args.recording)
         except (OSError, ValueError) as exc:
             raise CommandError(str(exc).splitlines()[0]) from None
-    prior = cfg.plant_model.resolved()
+    prior = cfg.axis.linear()
     try:
         if args.method == "frequency":
             fit = frequency.identify_frequency(rec, prior, args.holdout, args.segment, lag=not args.no_lag)
@@ -102,7 +104,10 @@ def main(args: argparse.Namespace) -> int:
         Path(args.bode).with_suffix(".txt").write_text("\n".join(lines) + "\n")
     if args.out:
         co = fit.coefficients
-        doc = {"plant_model": {"coefficients": {k: float(getattr(co, k)) for k in ("A", "B", "C", "K1", "K2")}}}
+        axis: dict = {"coefficients": {k: float(getattr(co, k)) for k in ("A", "B", "C", "K1", "K2")}}
+        if fit.tau_r:  # the regulator lag the frequency fit found beside the paper's model
+            axis["regulator_tau"] = float(fit.tau_r)
+        doc = {"axis": axis}  # an axis file: axis.file in a config, or tune/bode --model
         head = "".join(f"# {line}\n" for line in lines[: len(fit.ratios) + 4])
         Path(args.out).write_text(f"# pneuservo identify: {rec.source}\n{head}" + yaml.safe_dump(doc, sort_keys=False))
         print(f"wrote {args.out}")

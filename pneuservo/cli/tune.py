@@ -1,7 +1,7 @@
 """Tune PID, DSC and MDSC gains on the identified model and the nonlinear plant; write a controller YAML.
 
-The model is the config's plant_model, or --model FILE (e.g. what `pneuservo identify --out`
-wrote). The result goes to --out only, never to the live config. With --acceptance, the
+The model is the config's axis model, or --model FILE over it (an axis file, e.g. what
+`pneuservo identify --out` wrote). The result goes to --out only, never to the live config. With --acceptance, the
 control core's acceptance scenarios (the `pneuservo paper` runs) are played with the default
 and the tuned gains and compared.
 """
@@ -21,14 +21,15 @@ import yaml
 from pneuservo import config as config_mod
 from pneuservo.cli.main import add_config_arguments
 from pneuservo.commission import acceptance, tune
-from pneuservo.config.loader import load_section, read_yaml
-from pneuservo.config.schema import ControllerConfig, PlantModel
+from pneuservo.config.loader import load_section, with_axis_file
+from pneuservo.config.schema import ControllerConfig
 from pneuservo.errors import CommandError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
-    p.add_argument("--model", metavar="FILE.yaml", help="a YAML file with a plant_model section (default: the config's)")
+    p.add_argument("--model", metavar="FILE.yaml", help="an axis file (axis: {...}, what identify --out writes) "
+                                                       "over the config's axis model")
     p.add_argument("--controllers", default="pid,dsc,mdsc", help="comma-separated laws to tune")
     p.add_argument("--out", required=True, metavar="FILE.yaml", help="where the controller section is written")
     p.add_argument("--kind", choices=["pid", "dsc", "mdsc"], help="controller.kind written (default: the configured)")
@@ -47,13 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_model(cfg, path: str | None):
-    if not path:
-        return cfg
-    data = read_yaml(Path(path))
-    if not isinstance(data, dict) or "plant_model" not in data:
-        raise CommandError(f"{path}: no plant_model section")
-    pm = load_section(PlantModel, data["plant_model"], path, "plant_model")
-    return tune.model_config(cfg, pm.resolved())
+    return with_axis_file(cfg, path) if path else cfg
 
 
 def settings(args: argparse.Namespace) -> tune.Settings:
@@ -82,7 +77,7 @@ def main(args: argparse.Namespace) -> int:
         raise CommandError("--out must not be the live config")
     s = settings(args)
     start = time.perf_counter()
-    m = cfg.plant_model.resolved()
+    m = cfg.axis.linear()
     print(f"model: A={m.A:.5g} B={m.B:.5g} C={m.C:.5g} K1={m.K1:.5g}; spread {s.spread:.0%}, {s.draws} models per "
           f"linear case{f' + nonlinear plant over seeds {list(s.seeds)}' if s.nonlinear else ''}; "
           f"{s.generations} x {s.population} candidates per law")

@@ -148,9 +148,8 @@ def excitation_trajectory(excitation: Excitation) -> Trajectory:
 
 
 def stroke_of(cfg: Config) -> float:
-    """The rig's stroke: from the physical model if given, else the simulated rig's cylinder."""
-    phys = cfg.plant_model.physical
-    return (phys.cylinder if phys is not None else cfg.simulator.nonlinear.cylinder).stroke
+    """The rig's stroke, as the axis model describes it."""
+    return cfg.axis.cylinder.stroke
 
 
 def rig_run(cfg: Config, excitation: Excitation, record_path: str, profile_path: str,

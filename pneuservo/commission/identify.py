@@ -4,7 +4,7 @@ Only the ratios are identifiable from motion: dividing by A,
 
     G_u(s) = lam / (s^3 + b s^2 + c s),   lam = K1/A, b = B/A, c = C/A,   G_F(s) = kap / (...), kap = K2/A.
 
-Coefficients are written with A fixed to the prior model's A (the config's plant_model,
+Coefficients are written with A fixed to the prior model's A (the config's axis model,
 m V10 r for the physical default), which is what mid_stroke_linearisation does too, so
 the numbers compare directly. kap (K2) is identified only when the recording holds a known,
 varying force Fw (a simulated or a rig run with a load cell); otherwise K2 is reported as

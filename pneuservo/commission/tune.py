@@ -312,7 +312,7 @@ def baseline(cfg: Config, s: Settings, pool: Executor | None = None) -> Baseline
 
 def search(cfg: Config, kind: str, s: Settings, pool: Executor | None = None, log=None,
            base: Baseline | None = None) -> Result:
-    """Tune ``kind``'s gains on ``cfg`` (its plant_model is the identified model); ``base.current``
+    """Tune ``kind``'s gains on ``cfg`` (its axis model holds the identified coefficients); ``base.current``
     holds the other laws' metrics for the claims and is updated with the chosen gains' own."""
     base = base or baseline(cfg, s, pool)
     rng = np.random.default_rng([s.seed, list(SPACES).index(kind)])
@@ -384,6 +384,5 @@ def controller_section(cfg: Config, results: dict[str, Result], kind: str | None
 
 
 def model_config(cfg: Config, coeffs: Coefficients) -> Config:
-    """cfg with its controller model replaced by ``coeffs`` (e.g. the identified one)."""
-    return replace_path(cfg, "plant_model", dataclasses.replace(cfg.plant_model, coefficients=coeffs,
-                                                                physical=None))
+    """cfg with its axis model's coefficients replaced by ``coeffs`` (e.g. the identified ones)."""
+    return replace_path(cfg, "axis.coefficients", coeffs)

@@ -81,6 +81,75 @@ def load_section(cls: type[T], data: Any, source: str, path: str = "") -> T:
         raise ConfigError(f"{source}: {exc}") from None
 
 
+# Keys that moved: one line saying where (the old key is refused, never half-read).
+MOVED = {
+    ("plant_model",): "moved to axis: identified A B C K1 K2 are axis.coefficients, the physical parameters "
+                      "axis.cylinder, axis.K_v, axis.p10, axis.K_Ca, axis.K_Cb, axis.T0, axis.R, axis.k",
+    ("estimator", "pressure", "K_v"): "moved to axis.K_v (the axis model every estimator uses)",
+    ("estimator", "pressure", "coulomb"): "moved to axis.coulomb (the axis model every estimator uses)",
+}
+
+
+def _refuse_moved(data: dict, source: str) -> None:
+    for keys, why in MOVED.items():
+        node: Any = data
+        for key in keys:
+            node = node.get(key, _MISSING) if isinstance(node, dict) else _MISSING
+        if node is not _MISSING:
+            raise ConfigError(f"{source}: {'.'.join(keys)}: {why}")
+
+
+_MISSING = object()
+
+
+def _merge(base: dict, top: dict) -> dict:
+    """``top`` over ``base``, mappings merged key by key."""
+    out = dict(base)
+    for key, value in top.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def read_axis_file(path: Path) -> dict:
+    """The ``axis`` mapping of an axis file: a config fragment ``axis: {...}`` (what
+    ``identify --out`` writes), checked on its own so that its errors name it."""
+    from pneuservo.axis import AxisModel
+
+    frag = read_yaml(path)
+    if not isinstance(frag, dict) or set(frag) != {"axis"} or not isinstance(frag["axis"], dict):
+        raise ConfigError(f"{path}: must hold one section, axis: {{...}} (what pneuservo identify --out writes)")
+    if "file" in frag["axis"]:
+        raise ConfigError(f"{path}: axis.file: an axis file cannot name another")
+    load_section(AxisModel, frag["axis"], str(path), "axis")
+    return frag["axis"]
+
+
+def _axis_file(data: dict, file: Path) -> None:
+    """Fill the axis section from ``axis.file`` (relative to the config file), in place: the
+    keys the config gives besides ``file`` win over the file's."""
+    section = data.get("axis")
+    if not isinstance(section, dict) or section.get("file") is None:
+        return
+    name = section["file"]
+    if not isinstance(name, str):
+        raise ConfigError(f"{file}: axis.file: must be a path, got {name!r}")
+    path = Path(name) if Path(name).is_absolute() else file.parent / name
+    frag = read_axis_file(path)
+    data["axis"] = {**_merge(frag, {k: v for k, v in section.items() if k != "file"}), "file": str(path)}
+
+
+def with_axis_file(cfg: Config, path: str | Path) -> Config:
+    """``cfg`` with the axis file at ``path`` over its axis model (``tune``/``bode --model``)."""
+    from dataclasses import replace
+
+    from pneuservo.axis import AxisModel
+    from pneuservo.config.typed import to_dict
+
+    frag = read_axis_file(Path(path))
+    axis = load_section(AxisModel, {**_merge(to_dict(cfg.axis), frag), "file": str(path)}, str(path), "axis")
+    return replace(cfg, axis=axis)
+
+
 def load(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Config:
     """Load a config file (default: the packaged default), apply overrides, validate all.
 
@@ -96,4 +165,6 @@ def load(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Confi
     for item in overrides:
         apply_override(data, item)
     source = str(file) + (" (with --set)" if overrides else "")
+    _refuse_moved(data, source)
+    _axis_file(data, file)
     return load_section(Config, data, source)

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from hal.config import RigConfig
+from pneuservo.axis import AxisModel
 from pneuservo.config.typed import Invalid, spec
 from pneuservo.control.base import OutputLimits
 from pneuservo.control.dsc import DSCGains
@@ -18,29 +19,12 @@ from pneuservo.daemon.rt import RealtimeConfig
 from pneuservo.daemon.supervisor import SafetyConfig
 from pneuservo.daemon.telemetry import TelemetryConfig
 from pneuservo.estimator import EstimatorParams
-from pneuservo.model import Coefficients, Physical, unstable
+from pneuservo.model import unstable
 from pneuservo.plant.linear import Mismatch
 from pneuservo.plant.nonlinear import NonlinearParams
 from pneuservo.plant.sensors import SensorParams
 
 ControllerKind = Literal["pid", "dsc", "mdsc", "ffopid"]
-
-
-@dataclass(frozen=True)
-class PlantModel:
-    """The controller's model: coefficients identified on a rig, or physical parameters."""
-
-    coefficients: Coefficients | None = None
-    physical: Physical | None = None
-
-    def check(self) -> None:
-        if self.coefficients is not None and self.physical is not None:
-            raise Invalid("physical", "give either coefficients or physical, not both")
-
-    def resolved(self) -> Coefficients:
-        if self.coefficients is not None:
-            return self.coefficients
-        return (self.physical or Physical()).coefficients()
 
 
 @dataclass(frozen=True)
@@ -68,7 +52,8 @@ class LinearSim:
 
 @dataclass(frozen=True)
 class SimulatorConfig:
-    """The simulated rig: fidelity, parameters and sensors."""
+    """The simulated rig, the truth: fidelity, parameters and sensors. Nothing on the
+    controller's side reads it; the controller believes ``axis``."""
 
     plant: Literal["linear", "nonlinear"] = "nonlinear"
     seed: int = spec(0, ge=0)
@@ -84,7 +69,7 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class Config:
-    plant_model: PlantModel = field(default_factory=PlantModel)
+    axis: AxisModel = field(default_factory=AxisModel)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
@@ -112,12 +97,8 @@ class Config:
 
     def stroke_and_supply(self) -> tuple[float, float, float]:
         """(stroke [m], supply [Pa abs], p_atm [Pa abs]) of the axis the limits are checked against."""
-        axis = getattr(self, "axis", None)
-        if axis is not None:
-            return axis.cylinder.stroke, axis.p_supply, axis.p_atm
-        phys = self.plant_model.physical
-        nl = self.simulator.nonlinear
-        return (phys.cylinder if phys is not None else nl.cylinder).stroke, nl.p_supply, nl.p_atm
+        axis = self.axis
+        return axis.cylinder.stroke, axis.p_supply, axis.p_atm
 
     def _check_limits(self) -> None:
         """The safety limits against the stroke, the supply and the sensors' ranges."""

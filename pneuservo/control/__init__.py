@@ -37,7 +37,8 @@ def controller_class(kind: str) -> type[Controller]:
 
 
 def make_controller(cfg: "Config", kind: str | None = None, dt: float | None = None) -> Controller:
-    """Build the controller ``kind`` (default: cfg.controller.kind) from the config.
+    """Build the controller ``kind`` (default: cfg.controller.kind) from the config: the
+    model-based laws take their A, B, C, K1 from the axis model (cfg.axis.linear()).
 
     ``dt`` (default cfg.loop.period) is passed to laws whose constructor takes it (a
     discretised fractional-order filter does); the others get the period at each update.
@@ -46,7 +47,7 @@ def make_controller(cfg: "Config", kind: str | None = None, dt: float | None = N
     cls = controller_class(kind)
     gains = cfg.controller.gains(kind)
     limits = cfg.controller.limits
-    args: tuple = (cfg.plant_model.resolved(), gains, limits) if kind in MODEL_BASED else (gains, limits)
+    args: tuple = (cfg.axis.linear(), gains, limits) if kind in MODEL_BASED else (gains, limits)
     if "dt" in inspect.signature(cls).parameters:
         return cls(*args, dt=cfg.loop.period if dt is None else dt)
     return cls(*args)

@@ -16,8 +16,9 @@ __all__ = ["Measurement", "Plant", "make_plant"]
 def make_plant(cfg: Config, seed: int | None = None) -> Plant:
     """The plant of ``cfg.simulator.plant``; ``seed`` (default cfg.simulator.seed) seeds its sensors.
 
-    'linear': the controller's model with the configured mismatch factors, i.e. the paper's
-    simulations; 'nonlinear': the physical rig of plant.md.
+    'linear': the axis model's coefficients with the configured mismatch factors, i.e. the
+    paper's simulations (there the truth is defined relative to the model); 'nonlinear': the
+    physical rig of plant.md, ``simulator.nonlinear``, whatever the axis model believes.
     """
     # Imported here: the schema imports the plant modules.
     from pneuservo.plant.linear import LinearPlant
@@ -26,7 +27,7 @@ def make_plant(cfg: Config, seed: int | None = None) -> Plant:
     sim = cfg.simulator
     seed = sim.seed if seed is None else seed
     if sim.plant == "linear":
-        coeffs = cfg.plant_model.resolved().scaled(**dataclasses.asdict(sim.linear.mismatch))
+        coeffs = cfg.axis.linear().scaled(**dataclasses.asdict(sim.linear.mismatch))
         return LinearPlant(coeffs, cfg.loop.period, sim.sensor, sim.linear.substeps, seed)
     if sim.plant == "nonlinear":
         return NonlinearPlant(sim.nonlinear, cfg.loop.period, sim.sensor, seed, cfg.rig.valve.hysteresis)

@@ -27,7 +27,7 @@ Method (analytic structure, numerical Jacobian, model reduction):
    the exact DC velocity gain. K2/C is the exact DC velocity per unit of Fw.
 4. Normalisation: only K1/A, B/A, C/A (and K2/A) are identifiable from motion; A is set to
    the paper's m V10 r for the plant's cylinder, so that the result compares directly with
-   Physical(cylinder=params.cylinder).coefficients().
+   AxisModel(cylinder=params.cylinder).linear().
 """
 
 from __future__ import annotations

@@ -30,14 +30,14 @@ within a substep stops at zero so the stick test runs again.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from hal.messages import Valve
 from pneuservo.actuation import ValveSelector, set_pressure
 from pneuservo.config.typed import Invalid, spec
-from pneuservo.model import P_ATM, Cylinder
+from pneuservo.axis import AxisPhysics
 from pneuservo.plant.base import Measurement, Plant
 from pneuservo.plant.sensors import PositionSensor, PressureSensor, SensorParams
 
@@ -46,56 +46,17 @@ G = 9.80665  # m/s^2
 
 
 @dataclass(frozen=True)
-class NonlinearParams:
-    """The simulated rig. Defaults describe the worked default of control.md."""
+class NonlinearParams(AxisPhysics):
+    """The simulated rig, the truth: pneuservo.axis.AxisPhysics (the same fields, names and
+    defaults as the controller's ``axis`` model) plus the integrator's substeps."""
 
-    cylinder: Cylinder = field(default_factory=Cylinder)
-    p_supply: float = spec(7e5, gt=1.2e5, le=2e6, unit="Pa abs",
-                           doc="supply behind the regulator: a 6 bar gauge shop line")
-    p_atm: float = spec(P_ATM, gt=5e4, le=1.2e5, unit="Pa abs", doc="exhaust and ambient pressure")
-    T0: float = spec(293.0, gt=200, le=400, unit="K", doc="supply and chamber temperature (control.md)")
-    R: float = spec(287.0, gt=0, unit="J/(kg K)", doc="gas constant of air")
-    k: float = spec(1.4, ge=1.0, le=1.67, doc="ratio of specific heats; 1.4: adiabatic chambers")
-    regulator_tau: float = spec(
-        0.030, gt=0, le=1.0, unit="s",
-        doc="first-order lag of the proportional regulator; 30 ms sits in plant.md's 10-50 ms, "
-            "a fast piezo-pilot regulator into a short hose")
-    regulator_deadband: float = spec(
-        3000.0, ge=0, le=1e5, unit="Pa",
-        doc="full width of the regulator's dead band: 0.5 % of a 6 bar range, a typical hysteresis")
-    valve_C: float = spec(
-        3.0e-8, gt=0, le=1e-6, unit="m^3/(s Pa)",
-        doc="ISO 6358 sonic conductance of each valve path (3 l/(s bar), a 1/8\" 5/2 valve); "
-            "it sets the choked exhaust speed limit C rho0 R T0 / S2 of about 4.3 m/s and, with "
-            "b, the flow-pressure coefficients that make the mid-stroke linearisation near control.md")
-    valve_b: float = spec(0.3, gt=0, lt=1, doc="critical pressure ratio b of ISO 6358 (0.2-0.5 for valves)")
-    valve_r_laminar: float = spec(
-        0.995, gt=0, lt=1,
-        doc="pressure ratio above which the flow is laminar (linear in the drop): removes the "
-            "infinite slope of the ISO root at ratio 1; Simscape's ISO 6358 orifice takes "
-            "0.995-0.999, the low end keeps the pressure poles mild for a 0.1 ms substep")
-    valve_switch_time: float = spec(0.005, gt=0, le=0.1, unit="s",
-                                    doc="spool travel A <-> B; fast solenoid 5/2 valves switch in 3-10 ms")
-    coulomb: float = spec(8.0, ge=0, unit="N", doc="Coulomb friction of a 32 mm cylinder's seals")
-    breakaway: float = spec(12.0, ge=0, unit="N",
-                            doc="static (breakaway) friction; 1.5 x Coulomb, typical of lubricated seals")
-    stribeck_velocity: float = spec(0.01, gt=0, unit="m/s",
-                                    doc="velocity scale of the Stribeck drop from breakaway to Coulomb")
-    K_v: float = spec(40.0, ge=0, unit="N s/m", doc="viscous friction coefficient (control.md)")
-    alpha: float = spec(0.0, ge=-math.pi / 2, le=math.pi / 2, unit="rad",
-                        doc="inclination; gravity m g sin(alpha) pushes toward extension")
     substeps: int = spec(10, ge=1, le=1000, doc="integration substeps per control period")
 
     def check(self) -> None:
-        if self.breakaway < self.coulomb:
-            raise Invalid("breakaway", f"breakaway force {self.breakaway} N must be >= coulomb {self.coulomb} N")
-        if self.p_supply <= self.p_atm:
-            raise Invalid("p_supply", f"supply {self.p_supply} Pa must exceed p_atm {self.p_atm} Pa")
+        super().check()
         for name in ("dead_volume_1", "dead_volume_2"):
             if getattr(self.cylinder, name) <= 0.0:
                 raise Invalid(f"cylinder.{name}", "must be > 0 m^3 on the nonlinear plant (p' ~ 1/V at the stop)")
-        if self.valve_r_laminar <= self.valve_b:
-            raise Invalid("valve_r_laminar", f"must exceed the critical ratio valve_b = {self.valve_b}")
 
 
 def orifice(p_a: float, p_b: float, C: float, b: float, r_lam: float, psi_lam: float) -> tuple[float, float]:
