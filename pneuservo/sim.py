@@ -49,7 +49,9 @@ class Scenario:
     feedback: Feedback = "estimated"
     trajectory: str = "step:height=0.05,time=0"
     disturbance: str | None = None
-    noise: float | None = None  # position sensor noise [m RMS]; None keeps the config's
+    # Position sensor noise [m RMS] of the rig, known to the axis model too (a sensor that is
+    # not what the model believes is a robustness scenario); None keeps the config's.
+    noise: float | None = None
     duration: float = 1.0
     seed: int = 0
     overrides: tuple[tuple[str, object], ...] = ()  # dotted config path -> value, applied last
@@ -62,6 +64,7 @@ class Scenario:
         cfg = replace_path(cfg, "controller.kind", self.controller)
         if self.noise is not None:
             cfg = replace_path(cfg, "simulator.sensor.noise", float(self.noise))
+            cfg = replace_path(cfg, "axis.sensor.noise", float(self.noise))
         for path, value in self.overrides:
             cfg = replace_path(cfg, path, value)
         return cfg

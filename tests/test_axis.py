@@ -25,7 +25,7 @@ from pneuservo.sim import replace_path
 
 ROOT = Path(__file__).resolve().parent.parent / "pneuservo"
 # Everything built from the config on the controller's side of the loop.
-CONTROLLER_SIDE = [*sorted((ROOT / "control").glob("*.py")), ROOT / "estimator.py", ROOT / "axis.py",
+CONTROLLER_SIDE = [*sorted((ROOT / "control").glob("*.py")), ROOT / "estimator.py", ROOT / "axis.py", ROOT / "fallback.py",
                    ROOT / "batch" / "controllers.py", ROOT / "batch" / "estimators.py",
                    ROOT / "daemon" / "drive.py", ROOT / "commission" / "tune.py"]
 

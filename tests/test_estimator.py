@@ -31,6 +31,9 @@ from pneuservo.plant.sensors import PressureSensor, SensorParams
 
 DT = 1e-3
 COEFFS = AxisModel().linear()
+# The disturbance intensity these linear-plant figures were measured at; the default (5e7) is
+# tuned for the nonlinear plant (KalmanParams' docstring).
+LINEAR_TUNING = KalmanParams(q_d=1e7)
 SENSOR = SensorParams(resolution=10e-6, noise=5e-6)
 CYL = Cylinder()
 K_V = 40.0
@@ -91,7 +94,7 @@ class FiniteDifference:
 # --- the linear plant ---------------------------------------------------------------------
 
 def test_kalman_on_linear_plant_beats_finite_differences_by_an_order_of_magnitude():
-    e = rms(run_linear(KalmanEstimator(COEFFS, DT, sensor=SENSOR)))
+    e = rms(run_linear(KalmanEstimator(COEFFS, DT, LINEAR_TUNING, sensor=SENSOR)))
     fd = rms(run_linear(FiniteDifference()))
     # measured: x2 0.0019 m/s, x3 0.49 m/s^2 (true RMS 0.40 m/s, 8.5 m/s^2); FD 0.0093, 14.3
     assert e[1] < 0.003 and e[2] < 0.8
@@ -176,17 +179,17 @@ def test_regulator_lag_in_the_model_pays_off_when_the_plant_has_one():
             u = pd(reference((k + 1) * DT), x[0], x[1])
         return rms(np.array(rows)[200:])
 
-    with_lag = run(KalmanEstimator(COEFFS, DT, KalmanParams(regulator_lag=tau), SENSOR))
-    without = run(KalmanEstimator(COEFFS, DT, KalmanParams(), SENSOR))
+    with_lag = run(KalmanEstimator(COEFFS, DT, KalmanParams(q_d=LINEAR_TUNING.q_d, regulator_lag=tau), SENSOR))
+    without = run(KalmanEstimator(COEFFS, DT, LINEAR_TUNING, SENSOR))
     # measured: x3 0.48 m/s^2 with the lag modelled, 1.13 without
     assert with_lag[1] < 0.7 and with_lag[1] < 0.6 * without[1]
 
 
 def test_innovation_gate_rejects_outliers():
     sensor = dataclasses.replace(SENSOR, outlier_rate=0.01, outlier_size=1e-3)
-    gated = KalmanEstimator(COEFFS, DT, KalmanParams(gate=5.0), SENSOR)
+    gated = KalmanEstimator(COEFFS, DT, KalmanParams(q_d=LINEAR_TUNING.q_d, gate=5.0), SENSOR)
     e_gated = rms(run_linear(gated, sensor=sensor))
-    e_plain = rms(run_linear(KalmanEstimator(COEFFS, DT, sensor=SENSOR), sensor=sensor))
+    e_plain = rms(run_linear(KalmanEstimator(COEFFS, DT, LINEAR_TUNING, sensor=SENSOR), sensor=sensor))
     assert gated.gate.rejected > 5
     assert e_gated[2] < 0.8 and e_gated[2] < 0.5 * e_plain[2]
 

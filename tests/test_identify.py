@@ -185,7 +185,7 @@ def test_a_faulted_rig_run_exits_2_and_writes_nothing(tmp_path, capsys):
 
 def test_a_degenerate_fit_is_named(linear_run):
     cfg, run = linear_run
-    fit = idm.identify(idm.from_columns(run.data, "linear"), cfg.plant_model.resolved(), 0.3, 2.0)
+    fit = idm.identify(idm.from_columns(run.data, "linear"), cfg.axis.linear(), 0.3, 2.0)
     assert idm.degenerate(fit) == ""
     bad = dataclasses.replace(fit, b=5.5e-20, rel_std={**fit.rel_std, "B/A": math.inf})
     assert idm.degenerate(bad) == "B/A = 5.5e-20 +- inf %: the data do not determine it"

@@ -15,6 +15,7 @@ from pneuservo.errors import CommandError, PneuservoError
 SUBCOMMANDS = {
     "simulate": "simulate",
     "paper": "paper",
+    "robustness": "robustness",
     "check-config": "check_config",
     "sim-plant": "sim_plant",
     "identify": "identify",

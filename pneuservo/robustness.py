@@ -1,0 +1,260 @@
+"""The mismatch bench: every nonlinear-plant claim on rigs that differ from the axis model.
+
+Each scenario changes the simulated truth (``simulator.nonlinear``, ``simulator.sensor``) and
+leaves the axis model, and so the controller and the estimator, as configured: the controller
+does not know. Every scenario runs the cases of the paper's Fig. 10 (the 50 mm step and the
+1 Hz, 50 mm sine, paper.py) with MDSC and PID on estimated states over the noise seeds, on the
+batch engine (one batch per case and law, one column per scenario and seed). The position-only
+(Kalman) estimator is run on the nominal plant beside them.
+
+"No fault" replays the daemon's own supervisor (pneuservo.daemon.supervisor) on every cycle
+of a run: the readings, the estimates, the reference and u as the drive would hand them over.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.devices import PositionSensor, PressureSensor
+from hal.rig import Sample
+from pneuservo import batch, paper
+from pneuservo.batch.metrics import valve_switchings
+from pneuservo.config.schema import Config
+from pneuservo.daemon.supervisor import Supervisor
+from pneuservo.sim import Scenario
+
+SEEDS = paper.SEEDS
+REST_FROM = 1.0  # s: the step run is at rest after this (it settles within 0.1 s of the step at 0.1 s)
+RECORD = ("x_ref", "x", "x_true", "u", "x1_fb", "x2_fb", "x3_fb", "p1", "p2")
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """One named scenario: the truth's config paths and values, computed from the nominal config."""
+
+    key: str
+    label: str
+    truth: Callable[[Config], dict[str, object]]
+
+
+def _scale(*paths: str, factor: float) -> Callable[[Config], dict[str, object]]:
+    def truth(cfg: Config) -> dict[str, object]:
+        out = {}
+        for path in paths:
+            node = cfg
+            for part in path.split("."):
+                node = getattr(node, part)
+            out[path] = factor * node
+        return out
+    return truth
+
+
+def _supply(cfg: Config) -> dict[str, object]:
+    # -20 % of the gauge supply (the shop-line figure): 6 bar gauge -> 4.8 bar gauge.
+    nl = cfg.simulator.nonlinear
+    return {"simulator.nonlinear.p_supply": nl.p_atm + 0.8 * (nl.p_supply - nl.p_atm)}
+
+
+NL = "simulator.nonlinear"
+SCENARIOS = (
+    Mismatch("nominal", "nominal (the truth is the model)", lambda cfg: {}),
+    Mismatch("mass_x0.5", "moving mass x0.5", _scale(f"{NL}.cylinder.mass", factor=0.5)),
+    Mismatch("mass_x2", "moving mass x2", _scale(f"{NL}.cylinder.mass", factor=2.0)),
+    Mismatch("friction_x0.5", "Coulomb and breakaway friction x0.5",
+             _scale(f"{NL}.coulomb", f"{NL}.breakaway", factor=0.5)),
+    Mismatch("friction_x2", "Coulomb and breakaway friction x2", _scale(f"{NL}.coulomb", f"{NL}.breakaway", factor=2.0)),
+    Mismatch("Kv_x0.5", "viscous K_v x0.5", _scale(f"{NL}.K_v", factor=0.5)),
+    Mismatch("Kv_x2", "viscous K_v x2", _scale(f"{NL}.K_v", factor=2.0)),
+    Mismatch("supply_-20%", "supply pressure -20 % (gauge: 6 -> 4.8 bar)", _supply),
+    Mismatch("regulator_60ms", "regulator lag 30 -> 60 ms", lambda cfg: {f"{NL}.regulator_tau": 0.060}),
+    Mismatch("dead_volumes_x2", "dead volumes x2",
+             _scale(f"{NL}.cylinder.dead_volume_1", f"{NL}.cylinder.dead_volume_2", factor=2.0)),
+    Mismatch("position_noise", "position noise 10 um RMS, 1 um resolution",
+             lambda cfg: {"simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6}),
+    Mismatch("pressure_sensor", "pressure sensors: offset 0.05 bar, gain +3 %",
+             lambda cfg: {"simulator.sensor.pressure_offset": 5000.0, "simulator.sensor.pressure_gain": 1.03}),
+)
+KALMAN = "nominal_kalman"  # the nominal plant with the position-only estimator
+
+
+def scenario(key: str) -> Mismatch:
+    for m in SCENARIOS:
+        if m.key == key:
+            return m
+    raise KeyError(key)
+
+
+def cases() -> tuple[paper.Case, paper.Case]:
+    fig = next(f for f in paper.FIGURES if f.key == "fig10")
+    step, sine = fig.cases
+    return step, sine
+
+
+@dataclass
+class Result:
+    """Per-seed figures of one (scenario, case, controller); arrays over the seeds."""
+
+    metrics: dict[str, np.ndarray]
+    faults: list[list[str]]  # per seed: the fault codes the supervisor raised (names)
+    trace: dict[str, np.ndarray]  # seed 0's t, x_ref, x_true (for the plots, decimated)
+
+
+def _faults(cfg: Config, run: batch.BatchRun, i: int, x0: float) -> list[str]:
+    """The daemon's supervisor replayed on column i: the distinct fault codes it raises."""
+    sup = Supervisor(cfg.safety, cfg.loop.period, cfg.controller.limits)
+    pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)
+    s = Sample(fresh=True, age=0.0)
+    d = {k: run.data[k][:, i] for k in RECORD}
+    dt = cfg.loop.period
+    v_ref = np.gradient(d["x_ref"], dt)
+    seen: list[str] = []
+    for k in range(run.t.size):
+        s.x = float(d["x"][k]) + x0
+        s.p1, s.p2 = float(d["p1"][k]), float(d["p2"][k])
+        s.valid = pos.in_range(s.x) and prs.in_range(s.p1) and prs.in_range(s.p2)
+        rec = sup.check(float(run.t[k]), s, float(d["x_ref"][k]) + x0, float(d["x1_fb"][k]) + x0,
+                        float(d["x2_fb"][k]), float(d["x3_fb"][k]), float(d["u"][k]), 0, True, math.nan, 0,
+                        float(v_ref[k]))
+        if rec is not None and rec.code.name not in seen:
+            seen.append(rec.code.name)
+    return seen
+
+
+def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, controller: str,
+             seeds: Sequence[int], estimator: str = "auto") -> dict[str, Result]:
+    """One batch: every (scenario, seed) column of ``case`` with ``controller``."""
+    scen, params = [], {}
+    rows = [(m, seed) for m in mismatches for seed in seeds]
+    truths = [m.truth(cfg) for m, _ in rows]
+    for path in sorted({p for t in truths for p in t}):
+        nominal = cfg
+        for part in path.split("."):
+            nominal = getattr(nominal, part)
+        params[path] = [t.get(path, nominal) for t in truths]
+    for _, seed in rows:
+        scen.append(Scenario(controller=controller, plant="nonlinear", feedback="estimated",
+                             trajectory=case.trajectory, duration=case.duration, seed=seed,
+                             overrides=(("estimator.kind", estimator),)))
+    res = batch.run(cfg, scen, params, record=RECORD)
+    hyst = np.array([c.rig.valve.hysteresis for c in res.configs])
+    m = res.metrics(case.eval_from, hysteresis=hyst).as_dict()
+    t = res.t
+    rest = t >= REST_FROM
+    m["switchings_per_s"] = m["valve_switchings"] / (t[-1] - t[0])
+    m["rest_switchings_per_s"] = valve_switchings(np.nan_to_num(res.data["u"][rest]), hyst) / (t[-1] - REST_FROM)
+    out: dict[str, Result] = {}
+    x0 = 0.5 * cfg.simulator.nonlinear.cylinder.stroke  # the nonlinear plant starts at mid stroke
+    for j, mm in enumerate(mismatches):
+        cols = [i for i, (m_, _) in enumerate(rows) if m_ is mm]
+        i0 = cols[0]
+        out[mm.key] = Result(
+            {k: np.asarray(v, float)[cols] for k, v in m.items()},
+            [_faults(res.configs[i], res, i, x0) for i in cols],
+            {"t": t[::5], "x_ref": res.data["x_ref"][::5, i0], "x_true": res.data["x_true"][::5, i0]})
+    return out
+
+
+def _job(args: tuple) -> tuple[tuple, dict[str, Result]]:
+    cfg, keys, case, ctrl, seeds, estimator = args
+    return (case.label, ctrl, estimator), run_case(cfg, [scenario(k) for k in keys], case, ctrl, seeds, estimator)
+
+
+def run_all(cfg: Config, keys: Sequence[str] = tuple(m.key for m in SCENARIOS), seeds: Sequence[int] = SEEDS,
+            kalman: bool = True, pool: Executor | None = None) -> dict[tuple[str, str, str], Result]:
+    """Results keyed (scenario key, case label, controller); KALMAN is MDSC with position-only
+    estimates on the nominal plant. One batch per case and law, run on ``pool`` if given."""
+    todo = [(cfg, tuple(keys), case, ctrl, tuple(seeds), "auto") for case in cases() for ctrl in ("mdsc", "pid")]
+    if kalman:
+        todo += [(cfg, ("nominal",), case, "mdsc", tuple(seeds), "kalman") for case in cases()]
+    done = pool.map(_job, todo) if pool is not None else map(_job, todo)
+    out: dict[tuple[str, str, str], Result] = {}
+    for (label, ctrl, estimator), results in done:
+        for key, r in results.items():
+            out[(KALMAN if estimator == "kalman" else key, label, ctrl)] = r
+    return out
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A floor over the seeds: ``agg`` (worst or median) of the per-seed values against the bound."""
+
+    scenario: str
+    text: str
+    values: tuple[float, ...]
+    bound: float
+    unit: str
+    agg: str = "worst"
+    at_least: bool = False
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.values))
+
+    @property
+    def worst(self) -> float:
+        v = np.asarray(self.values)
+        return float(np.min(v) if self.at_least else np.max(v))
+
+    @property
+    def value(self) -> float:
+        return self.worst if self.agg == "worst" else self.median
+
+    @property
+    def holds(self) -> bool:
+        v = self.value
+        return bool(v >= self.bound if self.at_least else v <= self.bound)
+
+
+def _vals(a: np.ndarray, scale: float = 1.0) -> tuple[float, ...]:
+    """Per-seed values; a step that never settled (NaN) counts as infinitely bad."""
+    return tuple(float(x) * scale if math.isfinite(x) else math.inf for x in np.asarray(a, float))
+
+
+def claims(results: dict[tuple[str, str, str], Result]) -> list[Claim]:
+    """The paper's nonlinear-plant claims and issue 10's floors, per scenario present in results."""
+    step, sine = (c.label for c in cases())
+    out: list[Claim] = []
+    keys = list(dict.fromkeys(k[0] for k in results))
+    for key in keys:
+        s, n = results.get((key, step, "mdsc")), results.get((key, sine, "mdsc"))
+        if s is None or n is None:
+            continue
+        sm, nm = s.metrics, n.metrics
+        who = "position-only (Kalman)" if key == KALMAN else "MDSC, estimated"
+        out += [
+            Claim(key, f"{who}, 50 mm step: overshoot [%]", _vals(sm["overshoot"], 100), 5.0, "%"),
+            Claim(key, f"{who}, 50 mm step: overshoot [%] (the paper's claim)", _vals(sm["overshoot"], 100), 2.0, "%"),
+            Claim(key, f"{who}, 50 mm step: 2 % settling time [s]", _vals(sm["settling_time"]), 0.5, "s"),
+            Claim(key, f"{who}, 50 mm step: steady-state error [mm]", _vals(sm["steady_state_error"], 1e3), 0.1, "mm"),
+            Claim(key, f"{who}, 1 Hz 50 mm sine: RMS error [mm]", _vals(nm["rms_error"], 1e3), 1.0, "mm"),
+            Claim(key, f"{who}: runs with a supervisor fault", tuple(float(bool(a or b)) for a, b in
+                                                                   zip(s.faults, n.faults)), 0.0, "runs"),
+        ]
+        if key == "nominal":
+            out += [
+                Claim(key, f"{who}, 50 mm step: steady-state error [mm], median", _vals(sm["steady_state_error"], 1e3),
+                      0.05, "mm", agg="median"),
+                Claim(key, f"{who}, 1 Hz 50 mm sine: RMS error [mm] (nominal floor)", _vals(nm["rms_error"], 1e3),
+                      0.3, "mm"),
+            ]
+        if key != KALMAN:
+            out += [
+                Claim(key, f"{who}, at rest after the step: valve switchings per second",
+                      _vals(sm["rest_switchings_per_s"]), 1.0, "1/s"),
+                Claim(key, f"{who}, 1 Hz 50 mm sine: valve switchings per second",
+                      _vals(nm["switchings_per_s"]), 10.0, "1/s"),
+            ]
+        ps, pn = results.get((key, step, "pid")), results.get((key, sine, "pid"))
+        if ps is not None and pn is not None:
+            out += [
+                Claim(key, "50 mm step: PID / MDSC steady-state error",
+                      _vals(ps.metrics["steady_state_error"] / sm["steady_state_error"]), 1.0, "", at_least=True),
+                Claim(key, "1 Hz sine: PID / MDSC RMS error",
+                      _vals(pn.metrics["rms_error"] / nm["rms_error"]), 1.0, "", at_least=True),
+            ]
+    return out

@@ -1,0 +1,82 @@
+"""pneuservo robustness: the scenarios change the truth only; a small run writes its files and schema."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pneuservo import config
+from pneuservo import robustness as rb
+from pneuservo.cli.main import main as cli
+
+
+def test_every_scenario_changes_the_simulated_truth_only():
+    cfg = config.load()
+    assert len(rb.SCENARIOS) == 12 and rb.SCENARIOS[0].truth(cfg) == {}
+    for m in rb.SCENARIOS[1:]:
+        truth = m.truth(cfg)
+        assert truth and all(path.startswith("simulator.") for path in truth), m.key
+    assert rb.scenario("mass_x2").truth(cfg) == {"simulator.nonlinear.cylinder.mass": 2.0}
+    assert rb.scenario("friction_x0.5").truth(cfg) == {"simulator.nonlinear.coulomb": 4.0,
+                                                       "simulator.nonlinear.breakaway": 6.0}
+    supply = rb.scenario("supply_-20%").truth(cfg)["simulator.nonlinear.p_supply"]
+    p_atm = cfg.simulator.nonlinear.p_atm
+    assert supply - p_atm == pytest.approx(0.8 * (cfg.simulator.nonlinear.p_supply - p_atm), rel=1e-12)
+
+
+def result(**metrics) -> rb.Result:
+    base = {k: np.array([0.0, 0.0]) for k in ("overshoot", "settling_time", "steady_state_error", "rms_error",
+                                              "switchings_per_s", "rest_switchings_per_s")}
+    base.update({k: np.asarray(v, float) for k, v in metrics.items()})
+    return rb.Result(base, [[], []], {})
+
+
+def test_claims_take_the_worst_seed_and_the_median_where_said():
+    step, sine = (c.label for c in rb.cases())
+    res = {("nominal", step, "mdsc"): result(overshoot=[0.01, 0.06], steady_state_error=[4e-5, 8e-5],
+                                             settling_time=[0.1, math.nan]),
+           ("nominal", sine, "mdsc"): result(rms_error=[2e-4, 4e-4])}
+    res[("nominal", sine, "mdsc")].faults[1] = ["FOLLOWING_ERROR"]
+    by = {c.text: c for c in rb.claims(res)}
+    over = by["MDSC, estimated, 50 mm step: overshoot [%]"]
+    assert over.worst == pytest.approx(6.0) and not over.holds
+    assert by["MDSC, estimated, 50 mm step: 2 % settling time [s]"].worst == math.inf  # never settled
+    med = by["MDSC, estimated, 50 mm step: steady-state error [mm], median"]
+    assert med.value == pytest.approx(0.06) and not med.holds
+    assert by["MDSC, estimated, 50 mm step: steady-state error [mm]"].holds  # worst 0.08 <= 0.1
+    assert not by["MDSC, estimated, 1 Hz 50 mm sine: RMS error [mm] (nominal floor)"].holds  # 0.4 > 0.3
+    assert not by["MDSC, estimated: runs with a supervisor fault"].holds
+
+
+@pytest.mark.slow
+def test_small_run_writes_report_json_and_plots(tmp_path, capsys):
+    out = tmp_path / "rb"
+    assert cli(["robustness", "--out", str(out), "--scenarios", "pressure_sensor", "--seeds", "1", "--jobs", "2"]) == 0
+    assert "1 scenarios x 1 seeds" in capsys.readouterr().out
+    for name in ("report.md", "robustness.json", "step.png", "sine.png", "claims.png"):
+        assert (out / name).stat().st_size > 0, name
+    doc = json.loads((out / "robustness.json").read_text())
+    assert doc["schema"] == 1 and doc["seeds"] == [0]
+    assert list(doc["scenarios"]) == ["pressure_sensor"]
+    entry = doc["scenarios"]["pressure_sensor"]
+    assert isinstance(entry["pass"], bool) and entry["pass"] == all(c["pass"] for c in entry["claims"])
+    texts = [c["text"] for c in entry["claims"]]
+    assert "MDSC, estimated, 50 mm step: overshoot [%]" in texts
+    assert "MDSC, estimated, 1 Hz 50 mm sine: valve switchings per second" in texts
+    for c in entry["claims"]:
+        assert set(c) == {"text", "unit", "bound", "relation", "judged_on", "median", "worst", "pass", "per_seed"}
+        assert len(c["per_seed"]) == 1 and c["relation"] in ("<=", ">=") and c["judged_on"] in ("worst", "median")
+        if c["worst"] is not None:  # null: a step that never settled
+            assert c["pass"] == (c["worst"] >= c["bound"] if c["relation"] == ">=" else c["worst"] <= c["bound"])
+    report = (out / "report.md").read_text()
+    assert "pressure sensors: offset 0.05 bar, gain +3 %" in report and "pressure_gain = 1.03" in report
+
+
+def test_unknown_scenario_is_refused_in_one_line(tmp_path, capsys):
+    assert cli(["robustness", "--out", str(tmp_path), "--scenarios", "mass_x3"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown scenario 'mass_x3'" in err
+    assert not (tmp_path / "robustness.json").exists()
