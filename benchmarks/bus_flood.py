@@ -46,7 +46,7 @@ def one_run(duration: float, rate: float | None, max_rx: int) -> dict:
     with NetNs() as ns:
         dsp = ns.popen(PS + ["sim-plant", "-i", "udp_multicast", "-c", ns.group, *RT, *TOLERANT], cwd=REPO,
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        sock = Path(f"/tmp/psflood-{os.getpid()}.sock")
+        sock = Path(f"/tmp/psflood-{os.getpid()}-{max_rx}-{int(rate or 0)}.sock")
         run = ns.popen(PS + ["run", "-i", "udp_multicast", "-c", ns.group, "--socket", str(sock), "--enable",
                              "--duration", str(duration), "--set", f"rig.e2e.max_rx_frames={max_rx}", *TOLERANT],
                        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -56,13 +56,16 @@ def one_run(duration: float, rate: float | None, max_rx: int) -> dict:
             while not sock.exists() and run.poll() is None and time.monotonic() < end:
                 time.sleep(0.05)
             flood = ns.popen([sys.executable, "-m", "hal.bench.attack", "-c", ns.group, "flood", "--rate", str(rate),
-                              "--duration", "600"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              "--duration", str(duration + 2)], cwd=REPO, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
         out, err = run.communicate(timeout=duration + 180)
-        if flood is not None:
-            flood.kill()
-            flood.communicate(timeout=20)
+        sent = {}
+        if flood is not None:  # it outlasts the run by a little: the whole loop ran under it
+            fout, _ = flood.communicate(timeout=60)
+            sent = last_json(fout)
         dsp.send_signal(signal.SIGTERM)
         dsp.communicate(timeout=20)
+    sock.unlink(missing_ok=True)
     run = subprocess.CompletedProcess(run.args, run.returncode, out, err)
     if run.returncode != 0 and "{" not in run.stdout:
         raise RuntimeError(f"pneuservo run failed: {run.stderr.strip()[-800:]}")
@@ -75,7 +78,8 @@ def one_run(duration: float, rate: float | None, max_rx: int) -> dict:
             "max_error_mm": (final.get("tracking") or {}).get("max_error", float("nan")) * 1e3,
             "state": final["state"], "faults": sorted({f["name"] for f in final["faults"]}),
             "refused": rig["refused"], "refused_per_s": sum(rig["refused"].values()) / final["t"],
-            "sensor_lost": rig["lost"], "sensor_frames": rig["frames"]}
+            "sensor_lost": rig["lost"], "sensor_frames": rig["frames"],
+            "flood_sent": sent.get("sent", 0), "flood_achieved_per_s": sent.get("rate", 0.0)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"flood {r['flood_rate']:>7.0f}/s  max_rx {r['max_rx_frames']:>4}:  read p50 {r['read_p50_us']:6.0f} us  "
               f"p99 {r['read_p99_us']:6.0f} us ({r['read_p99_over_quiet']:.1f}x quiet)  max {r['read_max_us']:6.0f} us  "
               f"overruns {r['overruns']}  max error {r['max_error_mm']:.2f} mm  lost {r['sensor_lost']}  "
-              f"refused {r['refused_per_s']:.0f}/s  faults {r['faults']}")
+              f"refused {r['refused_per_s']:.0f}/s (flood sent {r['flood_achieved_per_s']:.0f}/s)  faults {r['faults']}")
     return 0
 
 
