@@ -38,7 +38,7 @@ class Trial:
     the seconds to watch after it; ``clear`` an Inject(CLEAR) when the watch ends."""
 
     name: str
-    action: tuple
+    action: tuple  # the trials run in this order; end_position last, as it leaves the piston outside
     codes: dict[F, BoundFn]
     setup: str = MOTION
     run: float = 1.0
@@ -118,10 +118,6 @@ TRIALS: tuple[Trial, ...] = (
     Trial("command_rejected", ("reject",), {
         F.DSP_CMD_REJECTED: _first_frame}, bus=False,
         why_not_bus="only the PC's own sender passes the codec's checks; a forged one is the 'forged' attack"),
-    Trial("end_position", ("force", -600.0, 0.0), {
-        F.END_POSITION: _b(lambda c: 0.1, "a 600 N load beats the cylinder (about 480 N at 6 bar on its "
-                                          "32 mm bore): 10 mm + safety.x_margin of travel in 100 ms")},
-          setup="near_end"),
     Trial("following_error", ("force", 520.0, 0.5), {
         F.FOLLOWING_ERROR: _b(lambda c: math.asin(480 / 520) / (2 * math.pi * 0.5) + 0.1 + c.safety.following_time,
                               "the 520 N, 0.5 Hz load passes the cylinder's ~480 N after 0.37 s, the error then "
@@ -145,6 +141,10 @@ TRIALS: tuple[Trial, ...] = (
     Trial("e2e_refused", ("attack", "replay", 1.5), {
         210: _b(lambda c: 1.5, "issue 11 part 4: persistent refusals are a fault (this one: 1 s of "
                                "replayed frames)")}, inproc=False, setup=""),
+    Trial("end_position", ("force", -600.0, 0.0), {
+        F.END_POSITION: _b(lambda c: 0.1, "a 600 N load beats the cylinder (about 480 N at 6 bar on its "
+                                          "32 mm bore): 10 mm + safety.x_margin of travel in 100 ms")},
+          setup="near_end"),
 )
 
 

@@ -143,6 +143,7 @@ def settle(pair: Pair, trial: Trial) -> None:
     deadline = time.monotonic() + 15.0
     enabled_since = None
     st: dict = {}
+    why = ""
     while time.monotonic() < deadline:
         st = pair.req("status").get("result") or {}
         if st.get("state") == "enabled":
@@ -151,14 +152,21 @@ def settle(pair: Pair, trial: Trial) -> None:
                 break
         else:
             enabled_since = None
+            x, lim = (st.get("rig") or {}).get("x"), load().safety  # the measured position
+            if isinstance(x, float) and not lim.x_min + 0.01 <= x <= lim.x_max - 0.01:
+                # left at an end by the last trial: the bench pushes the rod back in (enable is
+                # refused outside the end positions), 80 N pulses of 50 ms with the outputs safe
+                pair.inject(Inject(InjectKind.STEP, 80.0 if x > 0.5 * (lim.x_min + lim.x_max) else -80.0, 0.05))
+                time.sleep(0.3)
+                continue
             if st.get("state") in ("fault", "disabled"):
                 pair.req("reset-fault")
                 time.sleep(0.15)  # the DSP's next status shows the reset
-                pair.req("enable")
+                why = pair.req("enable").get("error") or why
         time.sleep(0.1)
     else:
         raise OSError(f"could not enable the drive within 15 s (state {st.get('state')}, "
-                      f"active faults {st.get('active_faults')})")
+                      f"active faults {st.get('active_faults')}, x {st.get('x')}): {why}")
     if trial.setup == "near_end":
         cfg = load()
         pair.req("move", {"position": cfg.safety.x_max - 0.01})
@@ -224,6 +232,9 @@ def bus_trial(pair: Pair, cfg, trial: Trial) -> list[Row]:
                                                   "stall of 3 ms as sent (the harness's sleeps stretch the 4 ms "
                                                   "gaps), + 1 period")) for c in trial.codes})
     time.sleep(trial.run)
+    if verb == "gains":  # put the configured gains back for the next trial
+        pair.req("gains", {"kind": args[0], "values": {k: getattr(getattr(cfg.controller, args[0]), k)
+                                                       for k in args[1]}})
     if trial.clear:
         pair.inject(Inject(InjectKind.CLEAR))
     if t_inj is None:

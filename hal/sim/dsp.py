@@ -247,6 +247,7 @@ class EmulatedDSP:
             self.reboots += 1
             self.state = DspState.BOOT
             self._outputs_safe()
+            self._note_state()  # a rebooting DSP's ticks return before they note anything
             return
         # Active over the next n ticks: ticks + 1 .. ticks + n.
         end = self.ticks + self._ticks(inj.duration) + 1 if inj.duration > 0 else _FOREVER
