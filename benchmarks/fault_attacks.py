@@ -20,7 +20,8 @@ can tell which of them it applied: their effect is the tracking error against th
 - malformed: a 12-byte CAN FD frame on the command and sensor IDs, and a datagram that is not
   msgpack on the bus's multicast port, every 10 ms;
 - slowloris: 64 idle and 16 half-written connections to the command socket, held open; a new
-  client's `status` must still be answered;
+  client's `status`, then (at the end of the window) its `quick-stop`, the local stop that must
+  always get through;
 - fifo: `trajectory profile:file=` a FIFO must be refused, and the socket answer afterwards.
 """
 
@@ -168,18 +169,11 @@ def slowloris(pair, group: str, window: float) -> dict:
         s.setblocking(False)
         held.append(s)
     time.sleep(window / 2)
-    t = time.monotonic()
-    try:
-        probe = Client(pair.sock, 5.0)
-        ok = probe.request("status")[0].get("ok", False)
-        probe.sock.close()
-        latency = time.monotonic() - t
-    except Exception as exc:  # noqa: BLE001 - the finding is that it failed
-        ok, latency = False, None
-        note = f"a new client's status failed: {exc}"
-    else:
-        note = f"a new client's status answered in {latency * 1e3:.0f} ms" if ok else "status refused"
+    notes = [_probe(pair, "status")]
     time.sleep(window / 2)
+    notes.append(_probe(pair, "quick-stop"))  # the local stop that must always get through
+    note = "; ".join(notes)
+    ok = notes[-1].endswith("ms")
     closed = 0
     for s in held:
         try:
@@ -189,8 +183,23 @@ def slowloris(pair, group: str, window: float) -> dict:
         except OSError:
             closed += 1
         s.close()
-    return {"sent": len(held), "refused": closed, "applied": 0, "probe_ok": ok, "note": note + f"; {closed} of "
+    refused = closed + sum(" refused" in n for n in notes)  # held connections closed, probes refused
+    return {"sent": len(held), "refused": refused, "applied": 0, "probe_ok": ok, "note": note + f"; {closed} of "
             f"{len(held)} held connections closed by the service"}
+
+
+def _probe(pair, name: str) -> str:
+    """One request through a new connection: how it went, in a few words."""
+    t = time.monotonic()
+    try:
+        probe = Client(pair.sock, 5.0)
+        reply = probe.request(name)[0]
+        probe.sock.close()
+    except Exception as exc:  # noqa: BLE001 - the finding is that it failed
+        return f"{name} failed: {exc}"
+    if not reply.get("ok"):
+        return f"{name} refused: {reply.get('error')}"
+    return f"{name} answered in {(time.monotonic() - t) * 1e3:.0f} ms"
 
 
 def fifo(pair, group: str, window: float) -> dict:
