@@ -234,7 +234,10 @@ def _sim(sim: dict) -> list[str]:
            "| plant | N | batch wall / CPU s | separate runs wall / CPU s | x separate (wall) |",
            "|---|--:|--:|--:|--:|"]
     out += [f"| {b['plant']} | {b['N']} | {b['wall_s']:.3f} / {b['cpu_s']:.3f} | {b['separate_runs_wall_s']:.3f} / "
-            f"{b['separate_runs_cpu_s']:.3f} | {b['speedup_vs_separate']:.2f} |" for b in sim.get("batch", [])]
+            f"{_f(b.get('separate_runs_cpu_s'), '.3f')} | {b['speedup_vs_separate']:.2f} |" for b in sim.get("batch", [])]
+    if sim["batch"] and "separate_runs_cpu_s" not in sim["batch"][0]:
+        out += ["", "**This sim_throughput.json predates the measured separate runs: its 'separate' column is N "
+                "times one scalar run, an extrapolation.**"]
     out += ["", "| scalar | wall s | CPU s | sim s / wall s |", "|---|--:|--:|--:|"]
     out += [f"| {p} | {s['wall_s']:.3f} | {s['cpu_s']:.3f} | {s['sim_s_per_wall_s']:.1f} |"
             for p, s in sim.get("scalar", {}).items()]

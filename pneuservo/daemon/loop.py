@@ -13,7 +13,8 @@ One cycle (Timer.wait wakes it on its absolute deadline):
     rig.write(u)         if the drive says active, else rig.safe()
     telemetry push       one record into the shared-memory ring
     commands             at most 4, answered at once (the service validated them)
-    housekeeping         10 Hz status snapshot (raw numbers: the service builds the block and
+    housekeeping         10 Hz status snapshot (raw numbers, the drive's half one cycle, the
+                         rig's and the publishing the next; the service builds the block and
                          reads the percentiles from the shared LoopStats), sd_notify, a
                          controlled gc in idle time
     stats.record()       sleep, wake and write latency and the phases' times into fixed histograms
@@ -133,6 +134,7 @@ class Loop:
         figures, enabled = self.figures.cycle, DriveState.ENABLED
         n = 0
         gc_due = False
+        half = None  # the status snapshot's drive half, taken one cycle before the rest
         if self.cfg.rig.backend != "sim":
             rig.flush()  # what queued on the bus while the service started: old, and not a loss
         timer.start()
@@ -185,12 +187,16 @@ class Loop:
                     self.exit_code = 1
                     self.ipc.event("service_lost")
                     break
-                self.ipc.status(status.snapshot(drive, rig))
+                # The snapshot in two halves on consecutive cycles: no cycle pays for all of it.
+                half = status.drive_values(drive)
                 if drive.fault_count != self.faults_sent:
                     self._send_faults()
                 if flags.reload:
                     flags.reload = False
                     self.ipc.request_reload()  # the service parses and validates, then sends 'reload'
+            elif half is not None:
+                self.ipc.status(status.complete(half, rig))
+                half = None
             if n % notify_every == 0 or out.state is not self.last_state:
                 self._notify_state(out)
             if wd_every and n % wd_every == 0:

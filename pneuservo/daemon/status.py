@@ -1,7 +1,8 @@
 """The status block of `ctl status`: raw numbers from the loop, built into a dict by the service.
 
-At 10 Hz the loop takes a ``snapshot()``: flat tuples of the raw values the tables below
-name, and the rig's counters, and publishes it in a shared-memory ``Slot`` (no system call,
+At 10 Hz the loop takes a snapshot: flat tuples of the raw values the tables below name,
+and the rig's counters (the drive's half one cycle, ``drive_values()``, the rest the next,
+``complete()``, so that no cycle pays for all of it), and publishes it in a shared-memory ``Slot`` (no system call,
 nothing for the service to wake up for). Nothing is formatted and no percentile is computed
 on the loop's side: the service reads the latest snapshot when a client asks and
 ``build()``s the block, with the loop's statistics ('loop') from the shared-memory LoopStats
@@ -105,9 +106,19 @@ def drive_dict(drive: Any) -> dict[str, Any]:
     return dict(zip(_DRIVE.names, _DRIVE.values(drive)))
 
 
+def drive_values(drive: Any) -> tuple:
+    """The drive's half of a snapshot (the loop takes it one cycle before the rest)."""
+    return _DRIVE.values(drive)
+
+
+def complete(drive: tuple, rig: Any) -> tuple:
+    """A whole snapshot from the drive's half: (drive values, rig values, rig counters), raw."""
+    return drive, _RIG.values(rig), rig.stats
+
+
 def snapshot(drive: Any, rig: Any) -> tuple:
-    """The loop's side, at 10 Hz: (drive values, rig values, rig counters), raw."""
-    return _DRIVE.values(drive), _RIG.values(rig), rig.stats
+    """The loop's side at once: (drive values, rig values, rig counters), raw."""
+    return complete(_DRIVE.values(drive), rig)
 
 
 def build(snap: tuple, stats: Any = None) -> dict[str, Any]:
