@@ -40,12 +40,13 @@ class KalmanParams:
     """Tuning of the model-driven filter (the measurement noise comes from the sensor).
 
     q_d = 5e7: MDSC with this filter on the nominal nonlinear plant (seeds 0-7, the 50 mm step
-    and the 1 Hz, 50 mm sine of `pneuservo robustness`) overshoots 3.05 % at worst, settles
-    within 0.065 mm and tracks the sine to 0.92 mm RMS; at the former 1e7 it was 3.54 %,
-    0.067 mm and 1.13 mm (above the 1 mm floor), at 3e8 the sine is 0.68 mm but the step
-    settles 0.20 mm off. Modelling the regulator lag (``regulator_lag`` = 30 ms) made it far
-    worse (12.7 %, 3.6 mm, 3.4 mm), and so did feeding the axis model's Coulomb friction in as
-    a known force (the steady-state error rose to 0.36 mm): the disturbance d carries both.
+    and the 1 Hz, 50 mm sine of `pneuservo robustness`, with the valve's 5 ms dwell) overshoots
+    4.95 % at worst, settles within 0.091 mm and tracks the sine to 1.33 mm RMS (the floor is
+    1 mm); at 1.5e8 the sine is 1.01 mm but the step settles 0.148 mm off, at the former 1e7
+    the sine was 1.13 mm before the dwell: q_d trades the sine against the step, and no value
+    meets both. Modelling the regulator lag (``regulator_lag`` = 30 ms) made it far worse
+    (12.7 % overshoot, 3.6 mm, 3.4 mm), and so did feeding the axis model's Coulomb friction in
+    as a known force (the steady-state error rose to 0.36 mm): the disturbance d carries both.
     """
 
     q_d: float = spec(5e7, gt=0, unit="(m/s^3)^2/s",
