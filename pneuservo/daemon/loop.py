@@ -115,7 +115,7 @@ class Loop:
         self.last_state: DriveState | None = None
         self.faults_sent = 0  # drive.fault_count when the service was last sent the new faults
         self.out = None  # the drive's (reused) DriveOutput, for the stop path
-        self.figures = RunFigures(timer.period * 1e-9)  # tracking error and valve switchings, for the summary
+        self.figures = RunFigures(timer.period * 1e-9)  # tracking error while enabled, for the summary
 
     def run(self) -> int:
         cfg_rt = self.cfg.realtime
@@ -163,7 +163,7 @@ class Loop:
             else:
                 rig.safe()
             c3 = clock()
-            figures(out.state is enabled, sample.x - out.x_ref, rig.last_valve)
+            figures(out.state is enabled, sample.x - out.x_ref)
             if push is not None:
                 push(t, out.x_ref, sample.x, out.x1, out.x2, out.x3, out.u if out.active else 0.0,
                      rig.last_voltage, float(rig.last_valve), sample.p1, sample.p2, STATE_CODES[out.state], float(out.fault),
@@ -416,7 +416,7 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
              "rig": {"voltage": loop.rig.last_voltage, "valve": float(loop.rig.last_valve), "state": loop.rig.state.value,
                      **loop.rig.stats, "refused": loop.rig.refusals()},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
-             "loop": loop.stats.summary(), "tracking": loop.figures.as_dict(t)}
+             "loop": loop.stats.summary(), "tracking": loop.figures.as_dict(t, loop.out.valve_switchings if loop.out is not None else 0)}
     loop._send_faults()  # those of the last 100 ms, before the service hears we stopped
     loop.ipc.event("stopped", **final)
     return final

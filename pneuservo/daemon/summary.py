@@ -1,8 +1,8 @@
 """The figures of a whole run, and the short block `pneuservo run` ends with on stderr.
 
 ``RunFigures`` is fed once a cycle by the loop (a few float operations, no allocation worth the
-name): the tracking error while the drive is enabled and the valve's changes of side. Its
-``as_dict`` goes into the run's final JSON under "tracking".
+name) with the tracking error while the drive is enabled. Its ``as_dict``, with the drive's
+valve switchings, goes into the run's final JSON under "tracking".
 
 ``human(final)`` renders the final JSON as a few lines a user reads. Each line is one function
 of the final dict in LINES, in order; a part of the daemon that adds figures to the final dict
@@ -24,33 +24,28 @@ def line(fn: Callable[[dict], str | None]) -> Callable[[dict], str | None]:
 
 
 class RunFigures:
-    """Tracking error x - x_ref while enabled [m], and valve switchings, over a run."""
+    """Tracking error x - x_ref while enabled [m] over a run; the valve's switchings are the
+    drive's own count (pneuservo.daemon.drive), given at the end."""
 
-    __slots__ = ("n", "sq", "max", "switches", "valve", "period")
+    __slots__ = ("n", "sq", "max", "period")
 
     def __init__(self, period: float) -> None:
         self.period = period
-        self.n, self.sq, self.max, self.switches = 0, 0.0, 0.0, 0
-        self.valve = None
+        self.n, self.sq, self.max = 0, 0.0, 0.0
 
-    def cycle(self, enabled: bool, error: float, valve: float) -> None:
+    def cycle(self, enabled: bool, error: float) -> None:
         if enabled and error == error:  # NaN != NaN: a cycle without a position is not counted
             self.n += 1
             self.sq += error * error
             if abs(error) > self.max:
                 self.max = abs(error)
-        if valve != self.valve:
-            if self.valve is not None:
-                self.switches += 1
-            self.valve = valve
 
-    def as_dict(self, duration: float) -> dict:
-        enabled = self.n * self.period
-        return {"enabled_time": enabled,
+    def as_dict(self, duration: float, valve_switchings: int) -> dict:
+        return {"enabled_time": self.n * self.period,
                 "rms_error": math.sqrt(self.sq / self.n) if self.n else None,
                 "max_error": self.max if self.n else None,
-                "valve_switches": self.switches,
-                "valve_switches_per_s": self.switches / duration if duration > 0 else None}
+                "valve_switches": valve_switchings,
+                "valve_switches_per_s": valve_switchings / duration if duration > 0 else None}
 
 
 def human(final: dict) -> str:
