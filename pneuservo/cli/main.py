@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "sim-plant": "sim_plant",
     "identify": "identify",
     "tune": "tune",
+    "commission": "commission",
     "bode": "bode",
     "ctl": "ctl",
     "run": "run",

@@ -1,0 +1,63 @@
+"""Commission a new axis: excite it, identify its physics, write the axis model, tune, prove.
+
+On the configured rig (the in-process emulated DSP by default, a bus with -i/-c, a serial
+line with --serial) the excitation runs through the daemon's own loop with the supervisor
+active; with --recording an earlier run's telemetry is used instead. Writes into --out: the
+excitation (excitation.csv), the run (run.npy), the fit report (report.md, report.json,
+fit.png) and, only when the fit is accepted, the axis model (axis.yaml) that `axis.file`
+reads. A faulted run, a degenerate fit or too wide an interval ends with exit 1, one line
+per reason, and no axis.yaml (docs/commissioning.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import yaml
+
+from pneuservo import config as config_mod
+from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
+from pneuservo.cli.main import add_config_arguments
+from pneuservo.commission import procedure, report
+from pneuservo.errors import CommandError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_arguments(p)
+    add_bus_arguments(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for the run, the report and axis.yaml")
+    p.add_argument("--recording", metavar="FILE.npy", help="identify from this daemon recording instead of a run")
+    p.add_argument("--no-realtime", action="store_true", help="on the in-process sim: run in simulated time")
+    p.add_argument("--margin", type=float, default=0.02, help="kept clear of each soft end position [m] (default 0.02)")
+
+
+def main(args: argparse.Namespace) -> int:
+    cfg = apply_bus_arguments(config_mod.load(args.config, args.overrides), args)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {out}: not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    if args.recording:
+        data, source = procedure.load_recording(args.recording), args.recording
+    else:
+        data, source = procedure.run_excitation(cfg, out, args.margin, not args.no_realtime), str(out / "run.npy")
+    rec = procedure.to_recording(cfg, data)
+    ident = procedure.identify(rec, procedure.known_from(cfg.axis))
+    verdict = procedure.judge(ident)
+    doc = report.write(out, source, cfg.axis, ident, verdict)
+    axis_file = out / "axis.yaml"
+    if axis_file.exists():
+        axis_file.unlink()  # an earlier run's model must not look like this run's
+    if not verdict.ok:
+        for line in verdict.refusals:
+            print(f"commission: {line}")
+        print(f"commission: no model written; the fit report is {out / 'report.md'}")
+        return 1
+    frag = procedure.axis_fragment(ident)
+    procedure.write_atomic(str(axis_file), f"# pneuservo commission: identified from {source}\n"
+                           + yaml.safe_dump(frag, sort_keys=False))
+    print(json.dumps(doc["estimates"], allow_nan=False))
+    print(f"wrote {axis_file} and {out / 'report.md'}")
+    return 0

@@ -1,0 +1,113 @@
+"""The commissioning fit report: report.md, report.json and fit.png in the output directory."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pneuservo.commission.physics import Identified
+
+PRIOR_KEYS = {"mass": ("cylinder", "mass"), "K_v": ("K_v",), "coulomb": ("coulomb",), "breakaway": ("breakaway",),
+              "regulator_tau": ("regulator_tau",), "regulator_deadband": ("regulator_deadband",),
+              "valve_C": ("valve_C",)}
+
+
+def _prior(axis, name: str) -> float | None:
+    keys = PRIOR_KEYS.get(name)
+    if keys is None:
+        return None
+    obj = axis
+    for k in keys:
+        obj = getattr(obj, k)
+    return float(obj)
+
+
+def _commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).parent)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def write(out: Path, source: str, axis, ident: Identified, verdict) -> dict:
+    """Write the report files; returns the JSON document."""
+    est = {n: {**e.as_dict(), "prior": _prior(axis, n)} for n, e in ident.estimates.items()}
+    for e in est.values():
+        e["value"] = _finite(e["value"])
+        e["ci95"] = [_finite(v) for v in e["ci95"]]
+    doc = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "commit": _commit(),
+        "command": sys.argv,
+        "source": source,
+        "accepted": verdict.ok,
+        "refusals": verdict.refusals,
+        "estimates": est,
+        "checks": {n: c.as_dict() for n, c in ident.checks.items()},
+        "not_identified": ident.problems,
+    }
+    (out / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    lines = [f"# Commissioning fit report", "", f"Recording: `{source}`. Date {doc['date']}, commit {doc['commit']}.", "",
+             "## Verdict", ""]
+    if verdict.ok:
+        lines.append("The fit is accepted: `axis.yaml` holds the identified axis model.")
+    else:
+        lines.append("The fit is refused, and no model was written:")
+        lines += [f"- {r}" for r in verdict.refusals]
+    lines += ["", "## Identified parameters", "",
+              "| parameter | identified | 95 % interval | the model believed | unit |", "|---|---|---|---|---|"]
+    for n, e in ident.estimates.items():
+        prior = _prior(axis, n)
+        lines.append(f"| {n} | {e.value:.5g} | [{e.lo:.5g}, {e.hi:.5g}] | {'' if prior is None else f'{prior:.5g}'} | {e.unit} |")
+    lines += ["", "## Held-out checks", "", "| model | NRMSE | residual check | samples |", "|---|---|---|---|"]
+    for n, c in ident.checks.items():
+        lines.append(f"| {n} | {c.nrmse:.4f} | {'pass' if c.residual_ok else 'FAIL'} | {c.samples} |")
+    if ident.problems:
+        lines += ["", "## Not identified from this run", ""] + [f"- {p}" for p in ident.problems]
+    if _plot(out / "fit.png", ident):
+        lines += ["", "![measured against predicted](fit.png)"]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return doc
+
+
+def _plot(path: Path, ident: Identified) -> bool:
+    tr = ident.traces
+    if "t" not in tr:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = tr["t"]
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax = axes[0]
+    sel = tr["force_selected"]
+    ax.plot(t, tr["a_measured"], lw=0.6, label="x'' measured (smoothed)")
+    ax.plot(t, np.where(sel, tr["a_predicted"], np.nan), lw=0.6, label="x'' from the pressures and the fit")
+    ax.set_ylabel("acceleration [m/s^2]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[1]
+    if "p_fed_measured" in tr:
+        ax.plot(t, tr["p_fed_measured"] * 1e-5, lw=0.6, label="fed chamber, measured")
+        ax.plot(t, tr["p_r_predicted"] * 1e-5, lw=0.6, label="regulator model")
+    ax.set_ylabel("pressure [bar gauge]")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle("Commissioning fit: measured against predicted")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True

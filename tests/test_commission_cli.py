@@ -1,0 +1,96 @@
+"""`pneuservo commission` end to end on the in-process emulated DSP, in simulated time, on a
+truth that differs from the axis model the controller believes (issue 14's mismatched rig)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import yaml
+
+from pneuservo.cli.main import main
+
+G = 9.80665
+MASS = 1.5
+LOAD = 10.0  # N against extension: gravity on an inclined axis, -m g sin(alpha)
+TRUTH = [
+    f"simulator.nonlinear.cylinder.mass={MASS}",
+    "simulator.nonlinear.coulomb=12.8",
+    "simulator.nonlinear.breakaway=19.2",
+    "simulator.nonlinear.K_v=28.0",
+    "simulator.nonlinear.regulator_tau=0.045",
+    f"simulator.nonlinear.alpha={math.asin(-LOAD / (MASS * G))!r}",
+    "simulator.sensor.noise=1e-5",
+    "simulator.sensor.pressure_noise=1000",
+]
+
+
+def _args(out, *extra):
+    argv = ["commission", "--out", str(out), "--no-realtime"]
+    for s in TRUTH:
+        argv += ["--set", s]
+    return argv + list(extra)
+
+
+@pytest.fixture(scope="module")
+def commissioned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("commission")
+    code = main(_args(out))
+    return code, out
+
+
+@pytest.mark.slow
+def test_the_identified_axis_model_is_within_the_floors(commissioned):
+    code, out = commissioned
+    assert code == 0
+    axis = yaml.safe_load((out / "axis.yaml").read_text())["axis"]
+    assert axis["cylinder"]["mass"] == pytest.approx(MASS, rel=0.10)
+    assert axis["K_v"] == pytest.approx(28.0, rel=0.10)
+    assert axis["coulomb"] == pytest.approx(12.8, rel=0.10)
+    assert axis["regulator_tau"] == pytest.approx(0.045, rel=0.20)
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["accepted"] and doc["refusals"] == []
+    assert doc["estimates"]["load"]["value"] == pytest.approx(LOAD, abs=1.0)
+    assert (out / "report.md").read_text().startswith("# Commissioning fit report")
+    assert (out / "fit.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_the_excitation_stays_inside_the_soft_end_positions(commissioned):
+    import numpy as np
+
+    _, out = commissioned
+    data = np.load(out / "run.npy")
+    assert 0.005 + 0.02 - 2e-3 <= data["x"].min() and data["x"].max() <= 0.295 - 0.02 + 2e-3
+    assert not np.any(data["fault"] != 0)
+
+
+@pytest.mark.slow
+def test_the_same_recording_gives_the_same_model(commissioned, tmp_path):
+    _, out = commissioned
+    code = main(["commission", "--out", str(tmp_path), "--recording", str(out / "run.npy")])
+    assert code == 0
+    a = yaml.safe_load((out / "axis.yaml").read_text())
+    b = yaml.safe_load((tmp_path / "axis.yaml").read_text())
+    assert a["axis"] == b["axis"]
+
+
+@pytest.mark.slow
+def test_a_fault_mid_run_writes_no_model(tmp_path, capsys):
+    (tmp_path / "axis.yaml").write_text("axis: {}\n")  # an earlier model must not survive a refused run
+    # A following-error limit the excitation's fast moves exceed: the supervisor faults mid-run.
+    code = main(_args(tmp_path, "--set", "safety.following_error=0.002"))
+    assert code == 1
+    assert not (tmp_path / "axis.yaml").exists()
+    err = capsys.readouterr()
+    assert "no model written" in err.out + err.err
+
+
+def test_a_recording_that_is_not_one_is_refused_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.npy"
+    bad.write_bytes(b"not numpy")
+    code = main(["commission", "--out", str(tmp_path / "o"), "--recording", str(bad)])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0]
