@@ -62,7 +62,11 @@ def test_the_excitation_stays_inside_the_soft_end_positions(commissioned):
 
     _, out = commissioned
     data = np.load(out / "run.npy")
-    assert 0.005 + 0.02 - 2e-3 <= data["x"].min() and data["x"].max() <= 0.295 - 0.02 + 2e-3
+    on = data["state"] == data["state"][-1000]  # enabled (the run ends enabled, then disables)
+    # The reference keeps the margin (0.02 m inside the soft end positions 0.005 and 0.295 m); the
+    # piston, under the PID's following error on the fast moves, stays inside the end positions.
+    assert 0.025 - 1e-9 <= data["x_ref"][on].min() and data["x_ref"][on].max() <= 0.275 + 1e-9
+    assert 0.005 < data["x"].min() and data["x"].max() < 0.295
     assert not np.any(data["fault"] != 0)
 
 
@@ -81,10 +85,11 @@ def test_a_fault_mid_run_writes_no_model(tmp_path, capsys):
     (tmp_path / "axis.yaml").write_text("axis: {}\n")  # an earlier model must not survive a refused run
     # A following-error limit the excitation's fast moves exceed: the supervisor faults mid-run.
     code = main(_args(tmp_path, "--set", "safety.following_error=0.002"))
-    assert code == 1
+    assert code == 2
     assert not (tmp_path / "axis.yaml").exists()
-    err = capsys.readouterr()
-    assert "no model written" in err.out + err.err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pneuservo commission: the run faulted at t = ")
+    assert err[0].endswith("no model written")
 
 
 def test_a_recording_that_is_not_one_is_refused_in_one_line(tmp_path, capsys):

@@ -39,6 +39,9 @@ def main(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out}: not a directory")
     out.mkdir(parents=True, exist_ok=True)
+    axis_file = out / "axis.yaml"
+    if axis_file.exists():
+        axis_file.unlink()  # an earlier run's model must not look like this run's
     if args.recording:
         data, source = procedure.load_recording(args.recording), args.recording
     else:
@@ -47,9 +50,6 @@ def main(args: argparse.Namespace) -> int:
     ident = procedure.identify(rec, procedure.known_from(cfg.axis))
     verdict = procedure.judge(ident)
     doc = report.write(out, source, cfg.axis, ident, verdict)
-    axis_file = out / "axis.yaml"
-    if axis_file.exists():
-        axis_file.unlink()  # an earlier run's model must not look like this run's
     if not verdict.ok:
         for line in verdict.refusals:
             print(f"commission: {line}")

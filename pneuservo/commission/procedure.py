@@ -21,6 +21,7 @@ The steps of `pneuservo commission` (docs/commissioning.md), each a function her
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -45,6 +46,7 @@ TOLERANCE = {
 }
 POSITIVE = ("mass", "regulator_tau")  # a degenerate fit: these must be > 0
 NONNEGATIVE = ("K_v", "coulomb", "breakaway", "regulator_deadband")
+EXCITATION_CONTROLLER = "pid"
 PRE_REST = 0.5  # s recorded after enabling before the excitation starts: the piston settles
 
 
@@ -61,7 +63,7 @@ def plan(stroke: float, x_min: float, x_max: float, start: float, margin: float 
     """The excitation inside [x_min + margin, x_max - margin] (the soft end positions) from ``start``."""
     lo, hi = max(0.0, x_min) + margin, min(stroke, x_max) - margin
     if not lo < start < hi:
-        raise CommandError(f"commission: the piston is at {start:.4f} m, outside the band [{lo:.4f}, {hi:.4f}] m "
+        raise CommandError(f"the piston is at {start:.4f} m, outside the band [{lo:.4f}, {hi:.4f}] m "
                            f"the excitation may use: move it inside first")
     # Excitation's band is [margin', stroke - margin'] of a stroke re-based on lo.
     exc = Excitation(start=start - lo, stroke=hi - lo, margin=0.0, **kw)
@@ -82,16 +84,16 @@ def recording(data: np.ndarray, dt: float, regulator, enabled_code: float, fault
     ``regulator`` converts the commanded voltage back to the set pressure (hal.devices.Regulator).
     """
     if len(data) == 0:
-        raise CommandError("commission: the recording is empty")
+        raise CommandError("the recording is empty")
     state = data["state"]
     on = np.flatnonzero(state == enabled_code)
     if len(on) == 0:
-        raise CommandError("commission: the drive was never enabled in the run: no model written")
+        raise CommandError("the drive was never enabled in the run: no model written")
     first = int(on[0])
     bad = np.flatnonzero(state[first:] == fault_code)
     if len(bad):
         k = first + int(bad[0])
-        raise CommandError(f"commission: the run faulted at t = {data['t'][k] - data['t'][first]:.3f} s "
+        raise CommandError(f"the run faulted at t = {data['t'][k] - data['t'][first]:.3f} s "
                            f"(fault code {int(data['fault'][k])}): no model written")
     last = int(on[-1]) + 1
     d = data[first:last]
@@ -171,7 +173,7 @@ def probe_position(cfg, tries: int = 500) -> float:
             if s.fresh and math.isfinite(s.x):
                 return float(s.x)
             time.sleep(cfg.loop.period)
-    raise CommandError(f"commission: no sensor frame from the rig in {tries} polls")
+    raise CommandError(f"no sensor frame from the rig in {tries} polls")
 
 
 def run_excitation(cfg, out, margin: float, realtime: bool) -> np.ndarray:
@@ -181,16 +183,20 @@ def run_excitation(cfg, out, margin: float, realtime: bool) -> np.ndarray:
 
     s = cfg.safety
     exc = plan(cfg.axis.cylinder.stroke, s.x_min, s.x_max, probe_position(cfg), margin)
-    profile, record = str(out / "excitation.csv"), str(out / "run.npy")
+    profile, record = str(out / "excitation.csv"), out / "run.npy"
     write_profile(exc, profile, cfg.loop.period)
-    for old in telemetry.segments(record) if os.path.exists(record) else ():
-        os.unlink(old)
+    for old in telemetry.segments(record) if record.exists() else ():
+        old.unlink()
+    # Recording paths are relative to telemetry.directory and stay inside it: the run records there.
+    # The excitation runs under PID: DSC and MDSC are built on the model being identified.
+    cfg = dataclasses.replace(cfg, telemetry=dataclasses.replace(cfg.telemetry, directory=str(out.resolve())),
+                              controller=dataclasses.replace(cfg.controller, kind=EXCITATION_CONTROLLER))
     summary: dict = {}
     code = run_loop(cfg, duration=exc.duration + PRE_REST + 0.3, realtime=realtime, enable=True,
-                    trajectory=f"profile:file={profile}", record=record, summary=summary)
+                    trajectory=f"profile:file={os.path.abspath(profile)}", record=record.name, summary=summary)
     if code != 0:
-        raise CommandError(f"commission: the excitation run ended with code {code}: no model written")
-    return load_recording(record)
+        raise CommandError(f"the excitation run ended with code {code}: no model written")
+    return load_recording(str(record))
 
 
 def load_recording(path: str) -> np.ndarray:
@@ -199,7 +205,8 @@ def load_recording(path: str) -> np.ndarray:
     try:
         return telemetry.load(path)
     except (OSError, ValueError, telemetry.TelemetryError) as exc:
-        raise CommandError(f"commission: {path}: {str(exc).splitlines()[0]}") from None
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CommandError(f"{msg if path in msg else f'{path}: {msg}'}") from None
 
 
 def to_recording(cfg, data: np.ndarray) -> Recording:
