@@ -12,7 +12,6 @@ per reason, and no axis.yaml (docs/commissioning.md).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import yaml
@@ -20,7 +19,7 @@ import yaml
 from pneuservo import config as config_mod
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
 from pneuservo.cli.main import add_config_arguments
-from pneuservo.commission import procedure, report
+from pneuservo.commission import procedure, prove, report
 from pneuservo.errors import CommandError
 
 
@@ -58,6 +57,13 @@ def main(args: argparse.Namespace) -> int:
     frag = procedure.axis_fragment(ident)
     procedure.write_atomic(str(axis_file), f"# pneuservo commission: identified from {source}\n"
                            + yaml.safe_dump(frag, sort_keys=False))
-    print(json.dumps(doc["estimates"], allow_nan=False))
+    model_cfg = config_mod.load(args.config, [*args.overrides, f"axis.file={axis_file.resolve()}"])
+    verdict_doc = prove.prove(model_cfg, ident, on_sim=cfg.rig.backend == "sim")
+    report.write_verdict(out, doc, verdict_doc)
+    for key, v in verdict_doc.items():
+        figures = ", ".join(f"{r['case']} {r['metric']} {r['worst']:.3g} {r['unit']}" if r["worst"] is not None
+                            else f"{r['case']} {r['metric']} diverged" for r in v["floors"])
+        print(f"{'holds' if v['holds'] else 'FAILS'}: {v['label']}: {figures}"
+              + (f"; faults {', '.join(v['faults'])}" if v["faults"] else ""))
     print(f"wrote {axis_file} and {out / 'report.md'}")
     return 0

@@ -148,9 +148,8 @@ def axis_fragment(ident: Identified) -> dict:
             axis[name] = est[name].value
     if axis.get("breakaway", math.inf) < axis["coulomb"]:
         axis["breakaway"] = axis["coulomb"]  # within their intervals: the model needs breakaway >= Coulomb
-    offsets = [est[n].value for n in ("p1_offset", "p2_offset") if n in est]
-    if offsets:
-        axis["sensor"] = {"pressure_offset": float(np.mean(offsets))}
+    # The pressure-sensor offsets are the HAL's calibration (rig.pressure_*), not the axis's
+    # physics: they stay in the report for the user to apply there.
     return {"axis": {k: float(v) if not isinstance(v, dict) else v for k, v in axis.items()}}
 
 

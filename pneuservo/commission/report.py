@@ -111,3 +111,24 @@ def _plot(path: Path, ident: Identified) -> bool:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
+
+
+def write_verdict(out: Path, doc: dict, verdict: dict) -> None:
+    """Add the robustness verdict to report.json and report.md."""
+    doc["robustness"] = verdict
+    (out / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    fails = [v["label"] for v in verdict.values() if not v["holds"]]
+    lines = ["", "## Robustness verdict", "",
+             "MDSC with the configured gains on the identified model, over noise seeds; worst over the seeds "
+             "against the floors (50 mm step overshoot <= 5 %, steady-state error <= 0.1 mm; 1 Hz, 50 mm sine "
+             "RMS <= 0.5 mm; no fault).", "",
+             "| scenario | step overshoot [%] | step steady-state error [mm] | sine RMS [mm] | faults | holds |",
+             "|---|---|---|---|---|---|"]
+    for v in verdict.values():
+        cells = [("diverged" if r["worst"] is None else f"{r['worst']:.3g}") for r in v["floors"]]
+        lines.append(f"| {v['label']} | {' | '.join(cells)} | {', '.join(v['faults']) or '-'} | "
+                     f"{'yes' if v['holds'] else '**no**'} |")
+    lines += ["", "It would not hold on: " + "; ".join(fails) + "." if fails else
+              "It holds on every scenario above."]
+    with open(out / "report.md", "a") as f:
+        f.write("\n".join(lines) + "\n")
