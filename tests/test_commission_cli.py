@@ -54,6 +54,9 @@ def test_the_identified_axis_model_is_within_the_floors(commissioned):
     assert doc["estimates"]["load"]["value"] == pytest.approx(LOAD, abs=1.0)
     assert (out / "report.md").read_text().startswith("# Commissioning fit report")
     assert (out / "fit.png").stat().st_size > 10_000
+    verdict = doc["robustness"]
+    assert {"configured_rig", "model", "mass_x0.7", "friction_x1.3"} <= set(verdict)
+    assert "## Robustness verdict" in (out / "report.md").read_text()
 
 
 @pytest.mark.slow
@@ -73,7 +76,7 @@ def test_the_excitation_stays_inside_the_soft_end_positions(commissioned):
 @pytest.mark.slow
 def test_the_same_recording_gives_the_same_model(commissioned, tmp_path):
     _, out = commissioned
-    code = main(["commission", "--out", str(tmp_path), "--recording", str(out / "run.npy")])
+    code = main(["commission", "--out", str(tmp_path), "--recording", str(out / "run.npy"), "--no-prove"])
     assert code == 0
     a = yaml.safe_load((out / "axis.yaml").read_text())
     b = yaml.safe_load((tmp_path / "axis.yaml").read_text())

@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="directory for the run, the report and axis.yaml")
     p.add_argument("--recording", metavar="FILE.npy", help="identify from this daemon recording instead of a run")
     p.add_argument("--no-realtime", action="store_true", help="on the in-process sim: run in simulated time")
+    p.add_argument("--no-prove", action="store_true", help="write the model without the robustness verdict")
     p.add_argument("--margin", type=float, default=0.02, help="kept clear of each soft end position [m] (default 0.02)")
 
 
@@ -57,6 +58,9 @@ def main(args: argparse.Namespace) -> int:
     frag = procedure.axis_fragment(ident)
     procedure.write_atomic(str(axis_file), f"# pneuservo commission: identified from {source}\n"
                            + yaml.safe_dump(frag, sort_keys=False))
+    if args.no_prove:
+        print(f"wrote {axis_file} and {out / 'report.md'}")
+        return 0
     model_cfg = config_mod.load(args.config, [*args.overrides, f"axis.file={axis_file.resolve()}"])
     verdict_doc = prove.prove(model_cfg, ident, on_sim=cfg.rig.backend == "sim")
     report.write_verdict(out, doc, verdict_doc)
