@@ -71,8 +71,9 @@ def test_a_local_stop_gets_through_slowloris_and_the_places_come_back(daemon):
         # a reserved place takes a stop only, and says so in one line
         refused = daemon.request("enable")
         assert refused == {"id": 1, "ok": False, "error": "enable: too many clients (64): this reserved "
-                                                          "connection may only disable or quick-stop"}, \
+                                                          "connection may only disable, quick-stop or ask the status"}, \
             (refused, daemon.request("status")["result"]["service"])
+        assert daemon.request("status")["result"]["service"]["connections"]["reserved_open"] >= 1  # status: allowed
         t0 = time.monotonic()
         stop = daemon.request("quick-stop")  # a stop on a raw connection: no interpreter start-up in the time
         took = time.monotonic() - t0

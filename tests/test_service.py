@@ -184,7 +184,7 @@ def test_many_clients_at_once_are_all_answered_and_the_excess_refused(daemon):
         for i, f in enumerate(files):
             first = json.loads(f.readline())
             if first.get("error") == "faults: too many clients (16): this reserved connection may only " \
-                                     "disable or quick-stop":
+                                     "disable, quick-stop or ask the status":
                 assert first["id"] == i and f.readline() == b""  # its one request answered, then closed
                 refused += 1
                 continue

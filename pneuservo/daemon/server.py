@@ -6,7 +6,7 @@ error and skipped to its newline), a line must be complete within daemon.line_ti
 its first byte and a silent connection is closed after daemon.idle_timeout, a client that
 does not read its replies is dropped, and a half-closed client gets its answers before the
 connection closes. Beyond daemon.max_clients, daemon.reserved_clients more places are kept
-for a local stop: such a connection may only disable or quick-stop, once, and a newer one
+for a local stop: such a connection may only disable, quick-stop or ask the status, once, and a newer one
 takes the place of the oldest that has not sent a whole line, so a flood of idle or
 half-written connections cannot keep a stop out. Beyond that, clients are told and closed. The socket file is bound under a umask, so it
 never exists with more permissions than daemon.mode. Service (service.py) adds what the
@@ -43,7 +43,7 @@ class DaemonConfig:
     max_line: int = spec(65536, ge=256, le=16 << 20, unit="B", doc="longest request line")
     max_clients: int = spec(64, ge=1, le=4096, doc="connections served at once; more are refused")
     reserved_clients: int = spec(4, ge=1, le=64, doc="connections beyond max_clients kept for a local stop: "
-                                                     "they may only disable or quick-stop")
+                                                     "they may only disable, quick-stop or ask the status")
     idle_timeout: float = spec(60.0, gt=0, le=86400.0, unit="s",
                                doc="a connection with nothing sent, pending or unread this long is closed")
     line_timeout: float = spec(5.0, gt=0, le=600.0, unit="s",
@@ -110,7 +110,8 @@ def error_line(message: str) -> bytes:
     return json.dumps({"id": None, "ok": False, "error": message}).encode() + b"\n"
 
 
-STOP_COMMANDS = frozenset({"disable", "quick-stop"})  # what a reserved connection may send
+STOP_COMMANDS = frozenset({"disable", "quick-stop"})  # ahead of every other command
+RESERVED_COMMANDS = STOP_COMMANDS | {"status"}  # what a reserved connection may send (status: the service's own)
 
 
 class Client:

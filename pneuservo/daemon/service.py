@@ -41,7 +41,7 @@ from pneuservo.daemon.faultlog import FILE as FAULTS_FILE
 from pneuservo.daemon.faultlog import FaultLog, state_directory
 from pneuservo.daemon import status
 from pneuservo.daemon.ipc import LoopEnd, ServiceEnd, ServiceError
-from pneuservo.daemon.server import STOP_COMMANDS, Client, SocketServer, bind_socket
+from pneuservo.daemon.server import RESERVED_COMMANDS, STOP_COMMANDS, Client, SocketServer, bind_socket
 from pneuservo.errors import ConfigError
 
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
@@ -77,9 +77,9 @@ class Service(SocketServer):
         except RequestError as exc:
             client.send(format_reply(exc.req_id, False, error=str(exc)))
             return
-        if client.stop_only and cmd.name not in STOP_COMMANDS:
+        if client.stop_only and cmd.name not in RESERVED_COMMANDS:
             client.send(format_reply(req_id, False, error=f"{cmd.name}: too many clients ({self.dcfg.max_clients}): "
-                                                          f"this reserved connection may only disable or quick-stop"))
+                                                          f"this reserved connection may only disable, quick-stop or ask the status"))
             return
         if cmd.name == "status":
             self.reply_status(client, req_id)
