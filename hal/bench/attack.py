@@ -7,8 +7,8 @@
 
 - replay: records every protocol frame for ``--record`` s, then sends the recording again,
   in a loop at its own pace, for ``--duration`` s (a capture ``--record`` s old and older);
-- forge: sends CommandFrames (``--voltage``, valve A) built by a codec of its own, so with a
-  valid CRC but its own counter; ``--sniff`` takes the PC's current counter from the bus and
+- forge: once the PC is heard, sends CommandFrames (``--voltage``, valve A) built by a codec
+  of its own, so with a valid CRC but its own counter; ``--sniff`` takes the PC's current counter from the bus and
   sends the next one, as an observer who knows the protocol would (no key: no valid MAC);
 - malformed: 12-byte frames on the sensor and command IDs, datagrams that are not msgpack
   (udp_multicast only) and random 32-byte frames, ``--count`` of each;
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     codec = CanCodec(args.base_id, args.node_id, "pc")
     with can.Bus(interface=args.interface, channel=args.channel, fd=True) as bus:
-        for sender in ("dsp", "pc") if getattr(args, "sniff", False) else ("dsp",):
+        for sender in ("dsp", "pc") if args.attack == "forge" else ("dsp",):  # forge: into a live PC stream
             if not wait_for(bus, codec, sender):
                 print(json.dumps({"attack": args.attack, "error": f"no {sender} frame heard"}), flush=True)
                 return 1
