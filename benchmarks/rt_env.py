@@ -159,12 +159,13 @@ def dma_latency_zero() -> Iterator[bool]:
 
 
 def commit() -> str:
-    """The repository's HEAD, '+dirty' if the working tree has changes to tracked files."""
+    """The repository's HEAD, '+dirty' if tracked files other than the benchmark results changed."""
     repo = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no", "--",
+                                ".", ":!benchmarks/*.json", ":!benchmarks/REPORT.md"],  # the results are not the code
                                capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
