@@ -32,8 +32,10 @@ def top_level(data: dict[str, dict | None]) -> dict[str, Any]:
     lat, cost, sim = data.get("loop_latency"), data.get("cycle_cost"), data.get("sim_throughput")
     r: dict[str, Any] = {k: None for k in KEYS}
     r["measured"] = provenance(data)
-    loads = [(p["load_average_start"] or [0])[0] for p in r["measured"].values()]
-    r["machine_state"] = "quiet" if loads and max(loads) <= QUIET_LOAD else "loaded"
+    loads = [(p["load_average_start"] or [0])[0] for p in r["measured"].values() if p["date"]]
+    unknown = [k for k, p in r["measured"].items() if not p["date"]]
+    r["machine_state"] = ("loaded" if loads and max(loads) > QUIET_LOAD else
+                          "unknown (JSONs without provenance)" if unknown or not loads else "quiet")
     first = lat or cost or sim
     if first:
         r["date"], r["commit"] = first.get("date"), first.get("commit")
@@ -106,7 +108,8 @@ def notes(r: dict[str, Any], data: dict[str, dict | None]) -> list[str]:
     lat, cost = data.get("loop_latency"), data.get("cycle_cost")
     st = {t["target"].split(" (")[0].split(",")[0]: t["status"] for t in r["targets"]}
     if r["machine_state"] == "loaded":
-        worst = max(r["measured"].items(), key=lambda kv: (kv[1]["load_average_start"] or [0])[0])
+        worst = max(((k, p) for k, p in r["measured"].items() if p["date"]),
+                    key=lambda kv: (kv[1]["load_average_start"] or [0])[0])
         out.append(f"Loaded machine: {worst[0]} started at a 1-min load average of "
                    f"{worst[1]['load_average_start'][0]} on {data[worst[0]]['machine']['cores']} cores (quiet means "
                    f"<= {QUIET_LOAD:g}). Every figure here is pessimistic; rerun on a quiet machine.")
@@ -272,7 +275,9 @@ def render(rep: dict) -> str:
             f"quiet means <= {QUIET_LOAD:g})."), "",
            "| JSON | date | commit | load average at start -> end | wall s | command |", "|---|---|---|---|--:|---|"]
     out += [f"| {k}.json | {p['date']} | {(p['commit'] or '')[:12]} | {p['load_average_start']} -> "
-            f"{p['load_average_end']} | {_f(p['wall_s'])} | `{p['command']}` |" for k, p in rep["measured"].items()]
+            f"{p['load_average_end']} | {_f(p['wall_s'])} | `{p['command']}` |" if p["date"] else
+            f"| {k}.json | not recorded: an older JSON, its figures unverified | | | | |"
+            for k, p in rep["measured"].items()]
     out += ["", "## Targets", "", "| target | measured | limit | status |", "|---|---|---|---|"]
     out += [f"| {t['target']} | {t['measured'] or 'n/a'} | {t['limit']} | {t['status']} |" for t in rep["targets"]]
     for name, why in rep.get("problems", {}).items():
