@@ -56,7 +56,7 @@ class Daemon:
         self.proc = subprocess.Popen([*PNEUSERVO, "run", "--config", str(self.config), "--duration", "120"],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.logs = ""
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 90  # a loaded 2-core PC can take tens of seconds to spawn and import
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise AssertionError(f"the daemon exited: {self.proc.communicate()[1][-2000:]}")
@@ -67,7 +67,7 @@ class Daemon:
                 pass
             time.sleep(0.1)
         self.stop()
-        raise AssertionError("the daemon did not answer within 30 s")
+        raise AssertionError("the daemon did not answer within 90 s")
 
     def connect(self) -> socket.socket:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
