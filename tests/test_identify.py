@@ -190,3 +190,5 @@ def test_a_degenerate_fit_is_named(linear_run):
     bad = dataclasses.replace(fit, b=5.5e-20, rel_std={**fit.rel_std, "B/A": math.inf})
     assert idm.degenerate(bad) == "B/A = 5.5e-20 +- inf %: the data do not determine it"
     assert "K1/A = -1 is not a finite positive value" == idm.degenerate(dataclasses.replace(fit, lam=-1.0))
+    poor = dataclasses.replace(fit, rel_std={**fit.rel_std, "B/A": 2.4})  # poor, reported, not refused
+    assert idm.degenerate(poor) == ""

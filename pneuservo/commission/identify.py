@@ -133,13 +133,13 @@ class Fit:
 
 def degenerate(fit: Fit) -> str:
     """Why a fit cannot be used as a model, or '': a ratio that is not finite and positive (C/A
-    may be 0), or whose one-sigma uncertainty is not finite or over 100 % (the data did not
-    determine it)."""
+    may be 0), or whose one-sigma uncertainty is not finite or over 1000 % (the data did not
+    determine it; a merely poor fit, e.g. B/A +- 240 % from a 4 s run, is reported, not refused)."""
     for name, value in fit.ratios.items():
         if not math.isfinite(value) or value < 0 or (value == 0 and name != "C/A"):
             return f"{name} = {value:.3g} is not a finite positive value"
     for name, rel in fit.rel_std.items():
-        if not math.isfinite(rel) or rel > 1.0:
+        if not math.isfinite(rel) or rel > 10.0:
             return f"{name} = {fit.ratios.get(name, math.nan):.3g} +- {rel * 100:.3g} %: the data do not determine it"
     return ""
 
