@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--out", default="robustness", metavar="DIR", help="output directory (default: ./robustness)")
     p.add_argument("--scenarios", metavar="KEY,...", help="a subset of the scenarios (default: all; "
-                   f"known: {', '.join(m.key for m in rb.SCENARIOS)})")
+                   f"known: {', '.join(m.key for m in rb.SCENARIOS)})".replace("%", "%%"))  # argparse formats help with %
     p.add_argument("--seeds", type=int, default=len(rb.SEEDS), metavar="N", help="noise seeds 0..N-1 (default 8)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
 
