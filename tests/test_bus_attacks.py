@@ -62,7 +62,10 @@ def test_a_replayed_capture_is_refused_and_the_loop_holds_position(netns, rundir
         refused = st["rig"]["refused"]
         # every replayed sensor frame (about half of the recording) refused as stale or too old
         assert refused["replay"] - before["replay"] > 0.3 * sent["sent"], refused
-        assert refused["crc"] == refused["mac"] == refused["malformed"] == refused["bus_error"] == 0
+        # the replayed commands carry the PC's own ID: heard back, they are refused as sent by
+        # somebody else (malformed: wrong_direction), never taken for its echoes
+        assert refused["crc"] == refused["mac"] == refused["bus_error"] == 0, str(refused)
+        assert refused["malformed"] - before["malformed"] <= sent["sent"], str(refused)
     finally:
         run.send_signal(signal.SIGTERM)
         run.communicate(timeout=30)

@@ -6,7 +6,6 @@ after the kill (measured on CLOCK_MONOTONIC by the DSP's event log, from the mom
 from __future__ import annotations
 
 import json
-import sys
 import signal
 import subprocess
 import time
@@ -20,15 +19,17 @@ from test_daemon_run import ctl, rundir, wait_for  # noqa: F401, F811 - rundir i
 RIG = RigConfig()
 
 
-def start(ns, d, *argv: str) -> subprocess.Popen:
-    return ns.popen(PNEUSERVO + list(argv), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def start(ns, d, *argv: str, stdin=None) -> subprocess.Popen:
+    return ns.popen(PNEUSERVO + list(argv), cwd=REPO, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                    text=True)
 
 
-def start_bench(ns, d, *dsp_args: str) -> tuple[subprocess.Popen, subprocess.Popen]:
+def start_bench(ns, d, *dsp_args: str, inject: bool = False) -> tuple[subprocess.Popen, subprocess.Popen]:
     """sim-plant and `run --enable` over udp_multicast in the namespace: (dsp, run)."""
     # the plant under SCHED_FIFO too (below the loop's 80): on a loaded 2-core machine a
     # SCHED_OTHER plant bunches its frames past the 10 ms sensor time-out
-    dsp = start(ns, d, "sim-plant", "-i", "udp_multicast", "-c", ns.group, "--realtime", "70", *dsp_args)
+    dsp = start(ns, d, "sim-plant", "-i", "udp_multicast", "-c", ns.group, "--realtime", "70", *dsp_args,
+                *(("--inject-stdin",) if inject else ()), stdin=subprocess.PIPE if inject else None)
     # Overrun supervision is the supervisor's tests' business; here a burst of them (a shared CI
     # machine stalls its vCPUs for ms at a time, SCHED_FIFO or not) must not stop the transport check.
     run = start(ns, d, "run", "-i", "udp_multicast", "-c", ns.group, "--socket",
@@ -77,36 +78,21 @@ def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
     assert len(safe) == 1 and RIG.watchdog_timeout - 0.005 <= safe[0] <= RIG.watchdog_timeout + 0.025, safe
 
 
-INJECT = """
-import sys
-from hal.drivers import open_link
-from hal.messages import Inject, InjectKind
-from pneuservo.cli.busargs import apply_bus_arguments
-from pneuservo.config.loader import load
-import argparse
-cfg = load(None, [])
-cfg = apply_bus_arguments(cfg, argparse.Namespace(interface="udp_multicast", channel=sys.argv[1], bitrate=None,
-                                                  serial=None))
-link = open_link(cfg.rig, role="pc")
-link.send(Inject(InjectKind[sys.argv[2]], float(sys.argv[3])))
-link.close()
-"""
-
-
 @pytest.mark.slow
 def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails(netns, rundir):
     """The daemon on the emulated DSP over the bus: the pressure readings freeze mid-motion (an
     injection sent to the DSP like the bench does), the drive raises the warning 105, falls back
     to the position-only Kalman filter and still completes the next moves."""
-    dsp, run = start_bench(netns, rundir)
+    dsp, run = start_bench(netns, rundir, inject=True)
     try:
         st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
         x0 = st["x"]
         assert ctl(rundir, "trajectory", "sine:amplitude=0.03,frequency=1")["ok"]
         time.sleep(0.3)  # in motion
-        inj = netns.popen([sys.executable, "-c", INJECT, netns.group, "STUCK", "1"], cwd=REPO,
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert finish(inj)[0] == 0
+        # the bench's hand on the DSP: an Inject frame from a second sender on the bus is refused
+        # by E2E (it is not the PC's stream), as it must be
+        dsp.stdin.write("STUCK:1\n")
+        dsp.stdin.flush()
         st = wait_for(rundir, run, lambda s: "pressure_fallback" in s.get("active_faults", []), timeout=10)
         assert st["state"] == "enabled"
         for target in (x0 - 0.04, x0 + 0.04):
