@@ -12,24 +12,10 @@ from hal.messages import InjectKind
 from pneuservo.daemon.drive import DriveState
 from pneuservo.daemon.plausibility import JumpFilter, OscillationDetector, StuckDetector
 from pneuservo.daemon.supervisor import FaultCode
-from test_drive import Bench  # the loop's cycle on the real in-process rig
+from test_drive import Bench, bench  # noqa: F401  (the fixture, shared)  # the loop's cycle on the real in-process rig
 
 F = FaultCode
 S = DriveState
-
-
-@pytest.fixture
-def bench():
-    benches: list[Bench] = []
-
-    def make(*args, **kw) -> Bench:
-        b = Bench(*args, **kw)
-        benches.append(b)
-        return b
-
-    yield make
-    for b in benches:
-        b.close()
 
 
 def fault_time(b: Bench, code: FaultCode) -> float:

@@ -11,24 +11,10 @@ from pneuservo.daemon.reference import Extent
 from pneuservo.daemon.supervisor import FaultCode
 from pneuservo.errors import CommandError
 from pneuservo.trajectory import parse
-from test_drive import Bench
+from test_drive import Bench, bench  # noqa: F401  (the fixture, shared)
 
 F = FaultCode
 S = DriveState
-
-
-@pytest.fixture
-def bench():
-    benches: list[Bench] = []
-
-    def make(*args, **kw) -> Bench:
-        b = Bench(*args, **kw)
-        benches.append(b)
-        return b
-
-    yield make
-    for b in benches:
-        b.close()
 
 
 @pytest.mark.slow
