@@ -20,6 +20,7 @@ from pneuservo import config as config_mod
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
 from pneuservo.cli.main import add_config_arguments
 from pneuservo.commission import procedure, prove, report
+from pneuservo.daemon.faultlog import write_atomic
 from pneuservo.errors import CommandError
 
 
@@ -56,8 +57,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"commission: no model written; the fit report is {out / 'report.md'}")
         return 1
     frag = procedure.axis_fragment(ident)
-    procedure.write_atomic(str(axis_file), f"# pneuservo commission: identified from {source}\n"
-                           + yaml.safe_dump(frag, sort_keys=False))
+    write_atomic(axis_file, (f"# pneuservo commission: identified from {source}\n"
+                             + yaml.safe_dump(frag, sort_keys=False)).encode(), mode=0o644)
     if args.no_prove:
         print(f"wrote {axis_file} and {out / 'report.md'}")
         return 0

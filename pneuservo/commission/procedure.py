@@ -153,13 +153,6 @@ def axis_fragment(ident: Identified) -> dict:
     return {"axis": {k: float(v) if not isinstance(v, dict) else v for k, v in axis.items()}}
 
 
-def write_atomic(path: str, text: str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def probe_position(cfg, tries: int = 500) -> float:
     """Where the piston is now: the first fresh sensor frame of the configured rig."""
     import time
