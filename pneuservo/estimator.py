@@ -41,10 +41,10 @@ class KalmanParams:
 
     q_d = 5e7: MDSC with this filter on the nominal nonlinear plant (seeds 0-7, the 50 mm step
     and the 1 Hz, 50 mm sine of `pneuservo robustness`, with the valve's 5 ms dwell) overshoots
-    4.95 % at worst, settles within 0.091 mm and tracks the sine to 1.33 mm RMS (the floor is
-    1 mm); at 1.5e8 the sine is 1.01 mm but the step settles 0.148 mm off, at the former 1e7
-    the sine was 1.13 mm before the dwell: q_d trades the sine against the step, and no value
-    meets both. Modelling the regulator lag (``regulator_lag`` = 30 ms) made it far worse
+    4.80 % at worst, settles within 0.075 mm and tracks the sine to 0.74 mm RMS, with MDSC's
+    beta^ held (its x3 is the model's, ``model_x3``; docs/control.md section 5). With beta^
+    adapting it was 4.95 %, 0.091 mm and 1.33 mm, and q_d traded the sine against the step
+    (1.5e8: sine 1.01 mm, step 0.148 mm off; 1e7: overshoot 7.1 %, sine 1.66 mm). Modelling the regulator lag (``regulator_lag`` = 30 ms) made it far worse
     (12.7 % overshoot, 3.6 mm, 3.4 mm), and so did feeding the axis model's Coulomb friction in
     as a known force (the steady-state error rose to 0.36 mm): the disturbance d carries both.
     """
@@ -98,6 +98,9 @@ class Estimator(ABC):
     """Estimates (x1, x2, x3) once per cycle from the position reading and the known command."""
 
     kind: ClassVar[str]
+    # x3 comes through the model from u itself, not from a measurement (pneuservo.control.mdsc,
+    # adapt_beta: the law's gain estimate cannot learn from it)
+    model_x3: ClassVar[bool] = False
 
     @abstractmethod
     def reset(self, x1: float, u0: float = 0.0) -> None:
@@ -226,6 +229,7 @@ class KalmanEstimator(SteadyKalman):
     """
 
     kind = "kalman"
+    model_x3 = True
 
     def __init__(self, coeffs: Coefficients, dt: float, params: KalmanParams | None = None,
                  sensor: SensorNoise | None = None) -> None:

@@ -14,7 +14,8 @@ are found bad:
 
 The fallback holds until reset() (the drive resets the estimator at enable and reset-fault),
 which tries the pressures again. The drive raises the warning PRESSURE_FALLBACK (105) and
-keeps control.
+keeps control; at the hand-over it returns MDSC's estimates to nominal and holds beta^ while
+x3 is the Kalman's (``model_x3``, docs/control.md section 5).
 """
 
 from __future__ import annotations
@@ -71,6 +72,10 @@ class PressureFallback(Estimator):
             if not self.fallen:
                 return self.pressure.update(dt, y, u, p1, p2)
         return xk
+
+    @property
+    def model_x3(self) -> bool:  # type: ignore[override] - the Kalman's once fallen
+        return bool(self.fallen)
 
     @property
     def reason(self) -> str:

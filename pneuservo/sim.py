@@ -104,6 +104,8 @@ def run(cfg: Config, scenario: Scenario) -> Run:
     valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell) if scenario.plant == "nonlinear" else None
     holding = Holding(vc.hold_band, cfg.drive.dwell)
     est = make_estimator(cfg) if scenario.feedback == "estimated" else None
+    if est is not None and hasattr(ctrl, "adapt_beta"):
+        ctrl.adapt_beta = not est.model_x3
     pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)  # the HAL's conversion
     ref_traj = trajectory.parse(scenario.trajectory)
     dist = trajectory.parse(scenario.disturbance) if scenario.disturbance else None

@@ -593,3 +593,24 @@ def test_pressures_back_after_a_fallback_are_used_again_at_the_next_enable(bench
     b.cmd("enable")
     b.run(100)
     assert not b.drive.estimator.fallen and F.PRESSURE_FALLBACK not in b.drive.supervisor.active
+
+
+def test_position_only_mdsc_keeps_control_with_the_bus_extra_period_of_delay(bench):
+    """The bus test's case in process: a sine, the pressures stuck mid-motion, then 4 cm moves,
+    with the sensor frames one period late (the DSP's DELAY injection: what a bus adds when the
+    command misses the DSP's next period). beta^ adapting on the Kalman's x3 was pumped to twice
+    nominal here and the loop hunted into the oscillation fault 405; held, every move completes."""
+    b = bench().enabled()
+    b.inject(InjectKind.DELAY, b.dt)
+    x0 = b.rig.sample.x
+    b.cmd("trajectory", spec="sine:amplitude=0.03,frequency=1")
+    b.run(300)
+    b.inject(InjectKind.STUCK, PRESSURES)
+    d = b.drive
+    b.run(1000, until=lambda o: d.estimator.fallen)
+    assert d.estimator.fallen
+    for target in (x0 - 0.04, x0 + 0.04):
+        b.cmd("move", position=target, tolerance=0.002)
+        out = b.run(5000, until=lambda o: o.motion_done or o.state is not S.ENABLED)
+        assert out.state is S.ENABLED and out.motion_done and abs(b.rig.sample.x - target) <= 0.002
+    assert b.codes() == [F.PRESSURE_FALLBACK] and d.controller.beta == d.controller._beta0

@@ -156,6 +156,7 @@ class MDSCBatch(DSCBatch):
         self.beta = self.beta0.copy()
         self.D = np.zeros_like(self.C_A)
         self.origin = np.zeros_like(self.C_A)
+        self.adapt_beta = True  # MDSC.adapt_beta, for every column
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
@@ -170,7 +171,7 @@ class MDSCBatch(DSCBatch):
         dt, S3 = self.dt, self.S3
         over = self.u_raw - u
         dbeta = -self.gamma_beta * (self.ubar * S3 + self.eta_beta * (self.beta - self.beta0)) * dt
-        self.beta = np.where(over * dbeta * self.ubar <= 0.0,
+        self.beta = np.where((over * dbeta * self.ubar <= 0.0) & self.adapt_beta,
                              np.maximum(self.beta_lo, np.minimum(self.beta_hi, self.beta + dbeta)), self.beta)
         th01, th02, th03 = self.th0
         d1 = self.g1 * (x1 * S3 - self.e1 * (self.th1 - th01)) * dt

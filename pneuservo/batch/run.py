@@ -241,6 +241,8 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
         ests = _cached(lambda c: (dataclasses.replace(c.axis, coulomb=0.0, breakaway=0.0), c.loop, c.estimator),
                        make_estimator, cfgs)
         est = make_batch_estimator(ekind, ests)
+        if hasattr(ctrl, "adapt_beta"):  # as sim.run
+            ctrl.adapt_beta = not ests[0].model_x3
         if ekind == "pressure":  # PressureEstimator.__init__'s fc, per column
             est.fc = np.array([c.axis.coulomb / c.axis.cylinder.mass for c in cfgs])
     # The HAL's conversion of the readings (rig.position, rig.pressure), per column.

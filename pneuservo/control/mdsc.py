@@ -104,6 +104,12 @@ class MDSC(DSC):
     reset() is DSC's (filters start at their input); it keeps the estimates, which mean the
     same after a re-enable anywhere (absolute coordinates). reset_estimates() returns them
     to nominal; the drive does that on reset-fault and on `ctl reset-estimates`.
+
+    ``adapt_beta`` False holds beta^ where it is (the caller sets it with the estimator's
+    ``model_x3``): an x3 estimate driven through the model by u itself (the position-only
+    Kalman filter) moves with u by the model's own gain, so ubar S3 says nothing about the
+    plant's gain, and beta^ adapted on it climbs until the one-period S3 loop,
+    (k3 + D^/eps) beta^/beta0 dt, passes 2 (docs/control.md section 5, the fallback).
     """
 
     kind = "mdsc"
@@ -114,6 +120,7 @@ class MDSC(DSC):
         super().__init__(coeffs, gains, limits)
         self.th0 = (0.0, -self._C_A, -self._B_A)
         self.reset_estimates()
+        self.adapt_beta = True
         self.ubar = self.u_raw = self.sat = 0.0
         self._pending = False
         self._x = (0.0, 0.0, 0.0)
@@ -137,7 +144,7 @@ class MDSC(DSC):
         over = self.u_raw - u  # > 0 where the rig got less than the law asked, < 0 where more
         # beta^ (projected): frozen when its change would push u further past what is applied.
         dbeta = -g.gamma_beta * (self.ubar * S3 + g.eta_beta * (self.beta - self._beta0)) * dt
-        if over * dbeta * self.ubar <= 0.0:
+        if self.adapt_beta and over * dbeta * self.ubar <= 0.0:
             lo, hi = g.beta_range
             b = self.beta + dbeta
             self.beta = max(lo * self._beta0, min(hi * self._beta0, b))

@@ -117,6 +117,7 @@ class Drive:
         if isinstance(self.estimator, PressureEstimator):  # position-only beside it (pneuservo.fallback)
             self.estimator = PressureFallback(self.estimator, KalmanEstimator.from_config(cfg))
         self.controllers = {k: make_controller(cfg, k, dt) for k in REGISTRY}
+        self._adapt_beta_as_estimated()
         self.kind = cfg.controller.kind
         self.controller = self.controllers[self.kind]
         self.supervisor = Supervisor(cfg.safety, dt, cfg.controller.limits)
@@ -181,8 +182,13 @@ class Drive:
             self.supervisor.active.add(FaultCode.PRESSURE_FALLBACK)
             self.supervisor.record(t, FaultCode.PRESSURE_FALLBACK, f"pressure sensors {est.reason}: "
                                    "estimating from the position only (Kalman)", float(fallen))
-        elif not fallen:
+            # What MDSC learnt on the failing readings (up to stuck_time of them) is not trusted,
+            # and beta^ cannot learn from position-only estimates (MDSC.adapt_beta).
+            self._reset_estimates()
+            self._adapt_beta_as_estimated()
+        elif not fallen and FaultCode.PRESSURE_FALLBACK in self.supervisor.active:
             self.supervisor.active.discard(FaultCode.PRESSURE_FALLBACK)
+            self._adapt_beta_as_estimated()
         active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
         u_raw = 0.0
         if active:
@@ -384,6 +390,13 @@ class Drive:
             reset = getattr(ctrl, "reset_estimates", None)
             if reset is not None:
                 reset()
+
+    def _adapt_beta_as_estimated(self) -> None:
+        """MDSC's beta^ adapts only on an x3 that is measured, not driven through the model by u."""
+        adapt = not self.estimator.model_x3
+        for ctrl in self.controllers.values():
+            if hasattr(ctrl, "adapt_beta"):
+                ctrl.adapt_beta = adapt
 
     def _cmd_move(self, t: float, name: str, args: dict) -> dict:
         self._refuse_unless_enabled(name)
