@@ -55,7 +55,7 @@ def codec_rows(n: int) -> list[Row]:
     cmds = [CommandFrame(k, 5.0 + 1e-4 * (k % 1000), Valve.A) for k in range(n)]
     db = load_db()
     sensor_db, cmd_db = db.get_message_by_name("SensorFrame"), db.get_message_by_name("CommandFrame")
-    cmd_sig = {"CRC": 0, "Counter": 1, "Valve": 1, "Enable": 1, "Voltage": 5.0}
+    cmd_sig = {"CRC": 0, "Counter": 1, "Timestamp": 0.5, "MAC": 0, "Valve": 1, "Enable": 1, "Voltage": 5.0, "Seq": 7}
     s_pc, s_dsp = SerialCodec(0x100, 1, "pc"), SerialCodec(0x100, 1, "dsp")
     wires = [s_dsp.encode(SensorFrame(k, 0.1, 2e5, 3e5)) for k in range(n)]
     rows = [
@@ -70,14 +70,16 @@ def codec_rows(n: int) -> list[Row]:
     return rows
 
 
-def bus_rows(interface: str, channel: str, n: int) -> list[Row]:
+def bus_rows(interface: str, channel: str, n: int, kernel_filter: bool = True) -> list[Row]:
     cfg = CanConfig(interface=interface, channel=channel, node_id=1)
-    with CanLink(cfg, "pc") as pc, CanLink(cfg, "dsp") as dsp:
+    with CanLink(cfg, "pc", kernel_filter=kernel_filter) as pc, CanLink(cfg, "dsp", kernel_filter=kernel_filter) as dsp:
+        if interface == "udp_multicast":
+            interface += " (kernel filter)" if pc.kernel_filter else " (no kernel filter)"
         cmds = [CommandFrame(k, 5.0, Valve.A) for k in range(n)]
         sensors = [SensorFrame(k, 0.1, 2e5, 3e5) for k in range(n)]
         rows = [timed(f"{interface}: send CommandFrame", n, lambda i: pc.send(cmds[i]))]
         drain(dsp)
-        drain(pc)  # udp_multicast: the PC hears its own commands back
+        drain(pc)  # udp_multicast without the kernel filter: the PC hears its own commands back
         rows.append(timed(f"{interface}: poll, nothing waiting", n, lambda i: pc.poll()))
 
         def wait_arrival(i: int) -> None:
@@ -87,6 +89,15 @@ def bus_rows(interface: str, channel: str, n: int) -> list[Row]:
         got: list = []
         rows.append(timed(f"{interface}: poll, one SensorFrame waiting", n, lambda i: got.extend(pc.poll()),
                           setup=wait_arrival))  # fmt: skip
+
+        def cycle_arrival(i: int) -> None:  # what a control cycle finds: the sensor frame and its own command
+            dsp.send(sensors[i])
+            pc.send(cmds[i])
+            wait_readable(pc)
+
+        rows.append(timed(f"{interface}: poll after own command sent, one SensorFrame waiting", n,
+                          lambda i: pc.poll(), setup=cycle_arrival))  # fmt: skip
+        drain(dsp)
         lat: list = []
         rows.append(timed(f"{interface}: send -> poll returns it (latency)", n,
                           lambda i: (dsp.send(sensors[i]), spin(pc, lat))))  # fmt: skip
@@ -94,6 +105,13 @@ def bus_rows(interface: str, channel: str, n: int) -> list[Row]:
         if lost:
             print(f"warning: {interface}: {lost} of {n} frames did not arrive in time", file=sys.stderr)
     return rows
+
+
+def merge(a: Row, b: Row) -> Row:
+    """Two halves of one measurement (interleaved with the other side of an A/B): their medians'
+    mean and the worse p99."""
+    return {"name": a["name"], "n": a["n"] + b["n"], "median_us": (a["median_us"] + b["median_us"]) / 2,
+            "p99_us": max(a["p99_us"], b["p99_us"])}
 
 
 def drain(link: CanLink) -> None:
@@ -150,8 +168,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     meta = provenance("benchmarks/hal_cost.py", sys.argv[1:])
-    if args.udp_only:
-        print(json.dumps(bus_rows("udp_multicast", args.group, args.n)))
+    if args.udp_only:  # the A/B of the kernel filter, interleaved twice (same machine state)
+        rows = [bus_rows("udp_multicast", args.group, args.n // 2, kf) for kf in (False, True, False, True)]
+        print(json.dumps([merge(a, b) for a, b in zip(rows[0] + rows[1], rows[2] + rows[3])]))
         return 0
     rows = codec_rows(args.n) + bus_rows("virtual", f"bench-{uuid.uuid4().hex[:8]}", args.n)
     if not args.no_udp:

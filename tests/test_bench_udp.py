@@ -156,10 +156,10 @@ def test_garbage_on_the_bus_is_counted_reported_and_never_applied(netns):
     link = summary["link"]
     assert link["crc"] == sent["bad_crc"] == 300
     assert link["bad_length"] == sent["bad_length"]
-    assert link["unknown_id"] == sent["unknown_id"]
+    assert link["unknown_id"] == 0  # the kernel filter drops IDs the DSP does not receive (hal.drivers.udp_filter)
     assert link["out_of_range"] == sent["out_of_range"]
-    assert summary["link_drops"] == 4 * 300
-    assert sent["status_rx_bad"] == 4 * 300  # reported in DspStatus (a 16-bit counter)
+    assert summary["link_drops"] == 3 * 300
+    assert sent["status_rx_bad"] == 3 * 300  # reported in DspStatus (a 16-bit counter)
     assert summary["rx_ok"] == sent["valid"]  # every valid command taken, none of the rest
     # Only the valid command (1 V, valve A) was ever applied; the garbage asked for 9-12.5 V on B.
     assert summary["applied_max_voltage"] == pytest.approx(1.0, abs=1e-3)

@@ -62,8 +62,8 @@ def test_a_replayed_capture_is_refused_and_the_loop_holds_position(netns, rundir
         refused = st["rig"]["refused"]
         # every replayed sensor frame (about half of the recording) refused as stale or too old
         assert refused["replay"] - before["replay"] > 0.3 * sent["sent"], refused
-        # the replayed commands carry the PC's own ID: heard back, they are refused as sent by
-        # somebody else (malformed: wrong_direction), never taken for its echoes
+        # the replayed commands carry the PC's own ID: the kernel filter drops them with its
+        # echoes (hal.drivers.udp_filter), as socketcan's would; they never count as sensor frames
         assert refused["crc"] == refused["mac"] == refused["bus_error"] == 0, str(refused)
         assert refused["malformed"] - before["malformed"] <= sent["sent"], str(refused)
     finally:
@@ -125,11 +125,11 @@ def test_malformed_frames_and_datagrams_are_counted_and_both_processes_keep_runn
         wait_for(rundir, run, lambda s: s.get("state") == "enabled")
         sent = attack(netns, "malformed", "--count", "200")
         assert sent == {"attack": "malformed", "short": 200, "not_msgpack": 200, "random": 200}
-        st = wait_for(rundir, run, lambda s: s["rig"]["refused"]["malformed"] >= 200)
+        # short frames on the sensor ID, every datagram, random frames fail their CRC; those on
+        # the PC's own (command) ID the kernel filter drops with its echoes (hal.drivers.udp_filter)
+        st = wait_for(rundir, run, lambda s: s["rig"]["refused"]["malformed"] >= 100 + 200
+                      and s["rig"]["refused"]["crc"] >= 100)
         assert st["state"] == "enabled" and run.poll() is None and dsp.poll() is None
-        refused = st["rig"]["refused"]
-        # short frames on the sensor ID, every datagram, random frames fail their CRC
-        assert refused["malformed"] >= 100 + 200 and refused["crc"] >= 100, refused
     finally:
         run.send_signal(signal.SIGTERM)
         out, err = run.communicate(timeout=30)

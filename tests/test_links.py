@@ -220,12 +220,13 @@ def test_crc_helper_is_what_the_link_puts_on_the_bus(can_cfg: CanConfig) -> None
 
 
 UDP_PAIR = """
-import json, time
+import can, json, socket, time
 from hal.config import CanConfig
 from hal.drivers.can_link import CanLink
 from hal.messages import CommandFrame, SensorFrame, Valve
 cfg = CanConfig(interface="udp_multicast", channel="{group}", node_id=1)
-with CanLink(cfg, "pc") as pc, CanLink(cfg, "dsp") as dsp:
+with CanLink(cfg, "pc", kernel_filter={kf}) as pc, CanLink(cfg, "dsp", kernel_filter={kf}) as dsp, \\
+        can.Bus(interface="udp_multicast", channel="{group}", fd=True) as raw:
     seqs, cmds = [], []
     for k in range(200):
         dsp.send(SensorFrame(k, 0.1, 2e5, 3e5))
@@ -233,23 +234,36 @@ with CanLink(cfg, "pc") as pc, CanLink(cfg, "dsp") as dsp:
         time.sleep(0.0005)
         seqs += [m.seq for m in pc.poll()]
         cmds += [m.seq for m in dsp.poll()]
+    # foreign frames: a uint16, a uint8 and a fixint standard ID, and a 29-bit one
+    for arb, ext in ((0x7FF, False), (0xF0, False), (0x10, False), (0x12345, True)):
+        raw.send(can.Message(arbitration_id=arb, data=bytes(32), is_extended_id=ext, is_fd=True))
+    # not python-can's layout, however short, or cut off inside it: let through, for the link to count
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for junk in (b"not msgpack", b"x", b"\\x8b\\xa9timestamp\\xcb"):
+        udp.sendto(junk, ("{group}", 43113))
     for _ in range(100):
         time.sleep(0.002)
         seqs += [m.seq for m in pc.poll()]
         cmds += [m.seq for m in dsp.poll()]
-    print(json.dumps({{"seqs": seqs, "cmds": cmds, "pc": pc.stats, "dsp": dsp.stats}}))
+    print(json.dumps({{"seqs": seqs, "cmds": cmds, "pc": pc.stats, "dsp": dsp.stats,
+                      "filters": [pc.kernel_filter, dsp.kernel_filter]}}))
 """
 
 
-def test_udp_multicast_pair_ignores_own_echoes() -> None:
-    """On udp_multicast every bus hears its own frames: they are skipped, not counted as errors."""
+@pytest.mark.parametrize("kernel_filter", [True, False])
+def test_udp_multicast_pair_ignores_own_echoes(kernel_filter: bool) -> None:
+    """On udp_multicast every bus hears its own frames and every other's: the kernel filter
+    drops them before Python sees them; without it they are skipped, not counted as errors."""
     from hal.bench.netns import NetNs
 
     with NetNs() as ns:
-        res = ns.run([sys.executable, "-c", UDP_PAIR.format(group=ns.group)], capture_output=True, text=True,
-                     timeout=60, cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+        res = ns.run([sys.executable, "-c", UDP_PAIR.format(group=ns.group, kf=kernel_filter)], capture_output=True,
+                     text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])  # fmt: skip
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
+    assert out["filters"] == [kernel_filter, kernel_filter]
     assert out["seqs"] == list(range(200)) and out["cmds"] == list(range(200))
-    assert out["pc"]["echo"] == 200 and out["dsp"]["echo"] == 200
-    assert out["pc"]["unknown_id"] == 0 and out["pc"]["lost"] == 0
+    echoes, foreign = (0, 0) if kernel_filter else (200, 4)
+    for side in ("pc", "dsp"):
+        assert out[side]["echo"] == echoes and out[side]["unknown_id"] == foreign, out[side]
+        assert out[side]["malformed"] == 3 and out[side]["lost"] == 0  # the datagrams that are not python-can's

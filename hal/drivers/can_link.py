@@ -2,10 +2,11 @@
 
 Reads with ``bus.recv(timeout=0)`` from the caller's loop, no Notifier thread, so the 1 kHz
 loop owns its process. Only the other side's IDs are received: by the bus's own filters where
-the driver filters in the kernel or the adapter (socketcan, ...), here otherwise. python-can's
-software filtering is not used: its ``recv(0)`` returns None on a frame it filtered out even
-when more frames wait behind it, and on udp_multicast every bus hears its own frames, so each
-own frame would end a poll early. Own frames heard back are counted as ``echo``, any other
+the driver filters in the kernel or the adapter (socketcan, ...), on udp_multicast by a BPF
+socket filter (hal.drivers.udp_filter: every bus there hears its own frames), here otherwise.
+python-can's software filtering is not used: its ``recv(0)`` returns None on a frame it
+filtered out even when more frames wait behind it, so each own frame would end a poll early.
+Own frames heard back (where no kernel filter drops them) are counted as ``echo``, any other
 frame that is not ours as ``unknown_id``.
 
 The protocol's frames are CAN FD (32 bytes, hal.protocol.can_codec): the bus is opened with
@@ -15,19 +16,22 @@ cannot unpack (a udp_multicast datagram that is not msgpack) is Malformed.
 
 from __future__ import annotations
 
+import select
 import time
 
 import can
 
 from hal.config import CanConfig, E2EConfig, RigConfig
 from hal.link import SKIP, Link, Malformed, Role, codec_options
+from hal.drivers import udp_filter
 from hal.protocol.can_codec import CanCodec
 from pneuservo.errors import RigError
 
 class CanLink(Link):
     seq_modulo = 1 << 32  # Seq of SensorFrame and CommandFrame on the wire
 
-    def __init__(self, cfg: CanConfig, role: Role = "pc", e2e: E2EConfig | None = None) -> None:
+    def __init__(self, cfg: CanConfig, role: Role = "pc", e2e: E2EConfig | None = None,
+                 kernel_filter: bool = True) -> None:
         e2e = e2e or E2EConfig()
         codec = CanCodec(cfg.base_id, cfg.node_id, role, **codec_options(e2e))
         filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in codec.rx_ids()]
@@ -42,6 +46,20 @@ class CanLink(Link):
         self._soft_filter = type(bus)._apply_filters is can.BusABC._apply_filters
         if self._soft_filter:
             bus.set_filters(None)
+        # udp_multicast is a plain UDP socket, one datagram a frame: the kernel drops the IDs we do
+        # not receive (our own echoes above all, hal.drivers.udp_filter), and a poll of the socket
+        # answers "nothing waiting" without python-can's recv (select, time(), filters) around it.
+        self._ready: select.poll | None = None
+        self.kernel_filter = False
+        if cfg.interface == "udp_multicast":
+            if kernel_filter:  # False: every frame to Python, as before (tests, benchmarks/hal_cost.py's A/B)
+                try:
+                    udp_filter.attach(bus.fileno(), codec.rx_ids())
+                    self.kernel_filter = True
+                except OSError:
+                    pass  # filtered here, as on any other software-filtered bus
+            self._ready = select.poll()
+            self._ready.register(bus.fileno(), select.POLLIN)
         self._logger: can.Listener | None = None
         if cfg.log_file:
             try:
@@ -77,6 +95,8 @@ class CanLink(Link):
             self._logger(msg)
 
     def _recv_raw(self) -> tuple[int, bytes] | object | None:
+        if self._ready is not None and not self._ready.poll(0):
+            return None
         try:
             msg = self._bus.recv(timeout=0)
         except can.CanError as exc:
