@@ -236,9 +236,10 @@ def _sim(sim: dict) -> list[str]:
             "measured: N scalar runs of the batch's N columns."), "",
            "| plant | N | batch wall / CPU s | separate runs wall / CPU s | x separate (wall) |",
            "|---|--:|--:|--:|--:|"]
-    out += [f"| {b['plant']} | {b['N']} | {b['wall_s']:.3f} / {b['cpu_s']:.3f} | {b['separate_runs_wall_s']:.3f} / "
+    out += [f"| {b['plant']} | {b['N']} | {b['skipped']} | | |" if "skipped" in b else
+            f"| {b['plant']} | {b['N']} | {b['wall_s']:.3f} / {b['cpu_s']:.3f} | {b['separate_runs_wall_s']:.3f} / "
             f"{_f(b.get('separate_runs_cpu_s'), '.3f')} | {b['speedup_vs_separate']:.2f} |" for b in sim.get("batch", [])]
-    if sim["batch"] and "separate_runs_cpu_s" not in sim["batch"][0]:
+    if sim["batch"] and "separate_runs_wall_s" in sim["batch"][0] and "separate_runs_cpu_s" not in sim["batch"][0]:
         out += ["", "**This sim_throughput.json predates the measured separate runs: its 'separate' column is N "
                 "times one scalar run, an extrapolation.**"]
     out += ["", "| scalar | wall s | CPU s | sim s / wall s |", "|---|--:|--:|--:|"]

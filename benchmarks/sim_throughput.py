@@ -3,8 +3,12 @@
 A benchmark, not a test: it measures this machine, which is shared and noisy, so every figure
 is the median of repeated runs and each comparison is a ratio taken in the same run.
 
-    python benchmarks/sim_throughput.py                 # full: about 3 minutes on 2 cores
-    python benchmarks/sim_throughput.py --quick         # smoke run: N up to 100, 1 repeat
+    python benchmarks/sim_throughput.py                 # full: about 4 minutes on 2 cores (quiet)
+    python benchmarks/sim_throughput.py --quick         # smoke run: N up to 10, 1 repeat, under a minute
+
+A loaded machine does not make it unbounded: --budget (480 s) bounds the scalar and batch
+measurements, and a size predicted not to fit in what is left is skipped and listed under
+"skipped" in the JSON (with the larger sizes after it), never extrapolated.
 
 Measured (closed loop MDSC, estimated feedback, a 5 cm step, 2 s per loop unless stated):
 - scalar: pneuservo.sim.run, one loop, linear and nonlinear plant (setup included);
@@ -131,22 +135,47 @@ def separate_runs(cfg: Config, plant: str, n: int) -> Callable[[], None]:
     return fn
 
 
-def bench_batch(cfg: Config, sizes: list[int], repeats: int) -> list[dict]:
+class Budget:
+    """The script's wall-time bound: a measurement whose predicted time (its size's share of
+    the one before it, which scales with N) would not fit in what is left is skipped, and
+    the JSON says so, never an extrapolated figure."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.t_end = seconds, time.monotonic() + seconds
+
+    def left(self) -> float:
+        return self.t_end - time.monotonic()
+
+    def refusal(self, predicted: float) -> str:
+        left = self.left()
+        return "" if predicted <= left else (f"skipped: predicted {predicted:.0f} s, {max(left, 0):.0f} s left "
+                                             f"of --budget {self.seconds:g} s")
+
+
+def bench_batch(cfg: Config, sizes: list[int], repeats: int, budget: Budget) -> list[dict]:
     rows = []
     for plant in ("linear", "nonlinear"):
+        last: dict | None = None
         for n in sizes:
             scen, params = batch_args(plant, n)
             reps = repeats if n * (10 if plant == "nonlinear" else 1) <= 1000 else max(1, min(repeats, 3))
+            sep_reps = repeats if n <= 10 else 1  # N >= 100 separate runs are a median in themselves
+            if last is not None:  # the batch's and the separate runs' time scale with N
+                grow = n / last["N"]
+                why = budget.refusal(grow * (reps * last["wall_s"] + sep_reps * last["separate_runs_wall_s"]))
+                if why:
+                    rows.append({"plant": plant, "N": n, "skipped": why})
+                    break
             fn = lambda: batch.run(cfg, scen, params)  # noqa: E731
             wall = median_wall(fn, reps)
             sep = separate_runs(cfg, plant, n)
-            sep_reps = repeats if n <= 10 else 1  # N >= 100 separate runs are a median in themselves
             sep_wall = median_wall(sep, sep_reps)
             rows.append({"plant": plant, "N": n, "repeats": reps, "wall_s": wall, "cpu_s": CPU[id(fn)],
                          "sim_s_per_wall_s": n * DURATION / wall, "separate_runs_repeats": sep_reps,
                          "separate_runs_wall_s": sep_wall, "separate_runs_cpu_s": CPU[id(sep)],
                          "speedup_vs_separate": sep_wall / wall,
                          "speedup_vs_separate_cpu": CPU[id(sep)] / CPU[id(fn)]})
+            last = rows[-1]
     return rows
 
 
@@ -282,20 +311,26 @@ def blas_threads() -> dict | str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="N up to 100, one repeat (a smoke run)")
+    ap.add_argument("--quick", action="store_true", help="N up to 10, one repeat (a smoke run)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--budget", type=float, default=480.0, metavar="S",
+                    help="wall time for the scalar and batch measurements: a size predicted not to fit is "
+                         "skipped and named so in the JSON (default 480 s; about 200 s on a quiet machine)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     meta = provenance("benchmarks/sim_throughput.py", argv)
     repeats = 1 if args.quick else args.repeats
     sizes = [1, 10] if args.quick else [1, 10, 100, 1000]
+    if args.budget <= 0:
+        ap.error("--budget must be > 0")
     cfg = Config()
+    budget = Budget(args.budget)
 
     scalar = bench_scalar(cfg, repeats)
-    rows = bench_batch(cfg, sizes, repeats)
-    big_n = sizes[-1]
-    scen, params = batch_args("nonlinear", big_n)
-    big = next(r for r in rows if r["plant"] == "nonlinear" and r["N"] == big_n)
+    rows = bench_batch(cfg, sizes, repeats, budget)
+    measured = [r for r in rows if r["plant"] == "nonlinear" and "skipped" not in r]
+    big = measured[-1]
+    big_n = big["N"]
     p_scen, p_params = batch_args("nonlinear", big_n, duration=0.2)
     threads = blas_threads()
     batch_profile = profile_top(lambda: batch.run(cfg, p_scen, p_params))
@@ -306,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         **finish(meta),
         "versions": versions(),
         "blas_threads": threads,
+        "budget_s": args.budget,
+        "skipped": [f"{r['plant']} N={r['N']}: {r['skipped']}" for r in rows if "skipped" in r],
         "batch_1000x2s_wall_s": big["wall_s"] if big_n == 1000 else None,
         "batch_1000x2s_cpu_s": big["cpu_s"] if big_n == 1000 else None,
         "single_nonlinear_realtime_factor": scalar["nonlinear"]["sim_s_per_wall_s"],
@@ -330,6 +367,9 @@ def print_table(r: dict) -> None:
         print(f"{plant:10} {'scalar':8} {1:5d} {s['wall_s']:8.3f} {s['cpu_s']:8.3f} {s['sim_s_per_wall_s']:13.2f}"
               f" {1.0:11.2f}")
     for row in r["batch"]:
+        if "skipped" in row:
+            print(f"{row['plant']:10} {'batch':8} {row['N']:5d} {row['skipped']}")
+            continue
         print(f"{row['plant']:10} {'batch':8} {row['N']:5d} {row['wall_s']:8.3f} {row['cpu_s']:8.3f}"
               f" {row['sim_s_per_wall_s']:13.2f} {row['speedup_vs_separate']:11.2f}")
     print(f"batch_1000x2s_wall_s              {r['batch_1000x2s_wall_s']}  (target <= 60)")

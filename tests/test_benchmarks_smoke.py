@@ -132,3 +132,20 @@ def test_loop_latency_quick_and_report(tmp_path):
 def test_run_all_names_a_missing_script(tmp_path):
     data, why = run_all.run_script("no_such_benchmark", [], tmp_path / "x.json", log=lambda s: None)
     assert data is None and "benchmarks/no_such_benchmark.py is not there" in why
+
+
+@pytest.mark.slow
+def test_sim_throughput_stays_inside_its_budget_and_says_what_it_skipped(tmp_path):
+    """A budget too small for the N = 10 batches: they are skipped and named, never extrapolated,
+    and the report renders the skipped rows."""
+    out = tmp_path / "sim_throughput.json"
+    subprocess.run([sys.executable, str(BENCH / "sim_throughput.py"), "--quick", "--budget", "0.01", "--out",
+                    str(out)], cwd=REPO, check=True, timeout=600, capture_output=True)
+    sim = json.loads(out.read_text())
+    rows = {(r["plant"], r["N"]): r for r in sim["batch"]}
+    assert set(rows) == {("linear", 1), ("linear", 10), ("nonlinear", 1), ("nonlinear", 10)}
+    for plant in ("linear", "nonlinear"):
+        assert rows[(plant, 1)]["wall_s"] > 0 and "skipped" not in rows[(plant, 1)]
+        assert rows[(plant, 10)]["skipped"].startswith("skipped: predicted") and "wall_s" not in rows[(plant, 10)]
+    assert len(sim["skipped"]) == 2 and sim["budget_s"] == 0.01 and sim["batch_1000x2s_wall_s"] is None
+    assert any("skipped: predicted" in line for line in report._sim(sim))
