@@ -82,12 +82,15 @@ def test_run_on_sim_plant_over_udp_multicast_then_sigkill(netns, rundir):
 def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails(netns, rundir):
     """The daemon on the emulated DSP over the bus: the pressure readings freeze mid-motion (an
     injection through the bench's hand on the DSP), the drive raises the warning 105 and falls
-    back to the position-only Kalman filter.
+    back to the position-only Kalman filter, and the following 4 cm moves each complete at their
+    target, with nothing else going wrong.
 
-    Known defect (issue 10, open): over the bus, position-only MDSC hunts on the following 4 cm
-    moves, and in about 3 of 8 runs the oscillation detector latches 405. So this checks what
-    holds every time: the fallback is raised, and each move either completes at its target or
-    ends in the oscillation fault with the safe output, never anything else."""
+    The bus adds up to a period of delay between the sample and the command's application,
+    with a phase set by the two clocks; with MDSC's beta^ adapting on the Kalman's x3 (which
+    moves with u by the model's own gain) that delay pumped beta^ to twice nominal and the
+    loop hunted into the oscillation fault 405 in about 3 runs of 8. beta^ is now held under
+    position-only estimates (MDSC.adapt_beta); tests/test_drive.py reproduces the delay in
+    process."""
     dsp, run = start_bench(netns, rundir, inject=True)
     try:
         st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
@@ -100,16 +103,12 @@ def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails
         dsp.stdin.flush()
         st = wait_for(rundir, run, lambda s: "pressure_fallback" in s.get("active_faults", []), timeout=10)
         for target in (x0 - 0.04, x0 + 0.04):
-            if st["state"] != "enabled":
-                break
-            ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--wait", "--wait-timeout", "20", ok=False)
+            # judged on the status below (it carries the estimates), not on the wait's own reply
+            ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--wait", "--wait-timeout", "15", ok=False)
             st = wait_for(rundir, run, lambda s: s.get("motion_done") or s.get("state") == "fault")
-            if st["state"] == "enabled":
-                assert st["x"] == pytest.approx(target, abs=0.002)
+            assert st["state"] == "enabled" and st["x"] == pytest.approx(target, abs=0.002), st
         codes = [f["code"] for f in ctl(rundir, "faults")["result"]["faults"]]
-        assert codes[0] == 105 and set(codes) <= {105, 405}, codes
-        if st["state"] != "enabled":
-            assert st["fault"] == 405 and st["rig"]["voltage"] == 0.0, st
+        assert codes == [105], codes
     finally:
         run.send_signal(signal.SIGTERM)
         rc, out, err = finish(run, timeout=60)
