@@ -135,6 +135,16 @@ def test_adaptation_is_the_euler_step_of_the_laws():
     assert ctrl.D == pytest.approx(DT * 10.0 * abs(S3), rel=1e-12)
 
 
+def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
+    """Under an x3 that is the model's (the Kalman filter: Estimator.model_x3) beta^ holds."""
+    ctrl = mdsc(MDSCGains(gamma_beta=1e-6, eta_beta=0.5))
+    ctrl.adapt_beta = False
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    u = ctrl.update(0.0, DT, 0.001, 0.02, 0.5, Reference(0.002, 0.01))
+    ctrl.applied(u)
+    assert ctrl.S3 != 0.0 and ctrl.beta == COEFFS.A / COEFFS.K1 and ctrl.d0 != 0.0 and ctrl.D > 0.0
+
+
 def test_signals_expose_the_estimates():
     ctrl = mdsc()
     closed_loop(ctrl, step(0.05), 0.3, Fw=FW)

@@ -80,3 +80,19 @@ def test_unknown_scenario_is_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unknown scenario 'mass_x3'" in err
     assert not (tmp_path / "robustness.json").exists()
+
+
+@pytest.mark.slow
+def test_position_only_mdsc_meets_issue_10s_kalman_floors_on_the_nominal_plant():
+    """Issue 10's position-only floors, worst over seeds 0-7 (`pneuservo robustness` computes the
+    same rows): 50 mm step overshoot <= 5 %, steady-state error <= 0.1 mm, 1 Hz 50 mm sine RMS
+    <= 1 mm, no fault. beta^ holds under the Kalman's x3 (MDSC.adapt_beta); adapting it, the
+    sine was 1.33 mm."""
+    from pneuservo.config.loader import load
+
+    cfg = load()
+    results = {(rb.KALMAN, case.label, "mdsc"): rb.run_case(cfg, [rb.scenario("nominal")], case, "mdsc", rb.SEEDS,
+                                                            "kalman")["nominal"] for case in rb.cases()}
+    floors = {c.text: c for c in rb.claims(results) if c.scenario == rb.KALMAN and "paper's claim" not in c.text}
+    assert len(floors) == 5 and all(len(c.values) == 8 for c in floors.values())
+    assert all(c.holds for c in floors.values()), {t: c.worst for t, c in floors.items()}
