@@ -57,6 +57,29 @@ def test_the_identified_axis_model_is_within_the_floors(commissioned):
     verdict = doc["robustness"]
     assert {"configured_rig", "model", "mass_x0.7", "friction_x1.3"} <= set(verdict)
     assert "## Robustness verdict" in (out / "report.md").read_text()
+    # The proof ran on the identified model (not the configured prior) with the written gains.
+    assert doc["proved_with"]["axis"]["mass"] == axis["cylinder"]["mass"]
+    assert doc["proved_with"]["axis"]["breakaway"] == axis["breakaway"]
+
+
+@pytest.mark.slow
+def test_the_gains_are_tuned_on_the_model_and_written_for_the_daemon(commissioned):
+    from pneuservo import config as config_mod
+    from pneuservo.config.loader import with_axis_file
+
+    code, out = commissioned
+    section = yaml.safe_load((out / "controller.yaml").read_text())
+    assert set(section) == {"controller"} and section["controller"]["kind"] == "mdsc"
+    doc = json.loads((out / "report.json").read_text())
+    g = doc["gains"]
+    assert section["controller"]["mdsc"] == g["chosen"] == doc["proved_with"]["gains"]
+    assert g["candidates"] > 1
+    if "tuned" in g:  # tuned only when it scores lower on the model than the configured gains
+        assert g["tuned"]["score"] < g["configured"]["score"]
+    sets = [f"controller.mdsc.{k}={v}" for k, v in g["chosen"].items()]
+    cfg = with_axis_file(config_mod.load(None, [*TRUTH, *sets]), out / "axis.yaml")
+    assert cfg.controller.mdsc.k1 == g["chosen"]["k1"]
+    assert "## Gains" in (out / "report.md").read_text()
 
 
 @pytest.mark.slow
@@ -76,20 +99,26 @@ def test_the_excitation_stays_inside_the_soft_end_positions(commissioned):
 @pytest.mark.slow
 def test_the_same_recording_gives_the_same_model(commissioned, tmp_path):
     _, out = commissioned
-    code = main(["commission", "--out", str(tmp_path), "--recording", str(out / "run.npy"), "--no-prove"])
+    code = main(["commission", "--out", str(tmp_path), "--recording", str(out / "run.npy"), "--no-tune", "--no-prove"])
     assert code == 0
     a = yaml.safe_load((out / "axis.yaml").read_text())
     b = yaml.safe_load((tmp_path / "axis.yaml").read_text())
     assert a["axis"] == b["axis"]
+    from pneuservo import config as config_mod
+
+    kept = yaml.safe_load((tmp_path / "controller.yaml").read_text())["controller"]["mdsc"]
+    mdsc = config_mod.load(None).controller.mdsc  # --no-tune writes the configured gains
+    assert kept == {k: getattr(mdsc, k) for k in ("k1", "k2", "k3")}
 
 
 @pytest.mark.slow
 def test_a_fault_mid_run_writes_no_model(tmp_path, capsys):
     (tmp_path / "axis.yaml").write_text("axis: {}\n")  # an earlier model must not survive a refused run
+    (tmp_path / "controller.yaml").write_text("controller: {}\n")
     # A following-error limit the excitation's fast moves exceed: the supervisor faults mid-run.
     code = main(_args(tmp_path, "--set", "safety.following_error=0.002"))
     assert code == 2
-    assert not (tmp_path / "axis.yaml").exists()
+    assert not (tmp_path / "axis.yaml").exists() and not (tmp_path / "controller.yaml").exists()
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("pneuservo commission: the run faulted at t = ")
     assert err[0].endswith("no model written")
@@ -102,3 +131,22 @@ def test_a_recording_that_is_not_one_is_refused_in_one_line(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(bad) in err[0]
+
+
+def test_the_gain_grid_starts_with_the_configured_gains_and_keeps_to_the_stability_conditions():
+    import dataclasses
+
+    from pneuservo import config as config_mod
+    from pneuservo.commission import gains
+    from pneuservo.model import unstable
+
+    cfg = config_mod.load(None)
+    mdsc, dt = cfg.controller.mdsc, cfg.loop.period
+    grid = gains.candidates(mdsc, dt)
+    assert grid[0] == {"k1": mdsc.k1, "k2": mdsc.k2, "k3": mdsc.k3}
+    assert len(grid) == len({tuple(g.values()) for g in grid})
+    # k3 x1.4 with D_max/eps on top breaks (k3 + D_max/eps) dt < 1 for a large enough D_max
+    wide = dataclasses.replace(mdsc, D_max=800.0 * mdsc.eps)
+    kept = gains.candidates(wide, dt)
+    assert all(not unstable("mdsc", dataclasses.replace(wide, **g), dt) for g in kept)
+    assert len(kept) < len(gains.FACTORS) ** 3

@@ -113,13 +113,42 @@ def _plot(path: Path, ident: Identified) -> bool:
     return True
 
 
-def write_verdict(out: Path, doc: dict, verdict: dict) -> None:
-    """Add the robustness verdict to report.json and report.md."""
+def write_gains(out: Path, doc: dict, tuned) -> None:
+    """Add the gains tuned on the identified model (commission.gains.Tuned) to both reports."""
+    rows = [("configured", tuned.configured)] + ([("tuned", tuned.best)] if tuned.improved else [])
+    doc["gains"] = {"candidates": tuned.candidates, "seeds": {k: list(v) for k, v in tuned.seeds.items()},
+                    "chosen": tuned.best.gains,
+                    **{name: {"gains": c.gains, "score": _finite(c.score),
+                              "figures": {k: _finite(v) for k, v in c.figures.items()}, "faults": list(c.faults)}
+                       for name, c in rows}}
+    (out / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    lines = ["", "## Gains", "",
+             f"MDSC's k1, k2, k3 in `controller.yaml`, picked on the identified model as the truth (estimated states, "
+             "noise seeds " + "; ".join(f"{case} {', '.join(map(str, s))}" for case, s in tuned.seeds.items())
+             + f") from {tuned.candidates} candidates: the lowest worst floor ratio, the largest value/bound of the "
+             "overshoot and the sine's RMS at their worst and the settled error at its upper quartile over the "
+             "seeds (stick-slip makes it chaotic in the run); <= 1 holds.", "",
+             "| gains | k1 [1/s] | k2 [1/s] | k3 [1/s] | step overshoot, worst [%] | step steady-state error, "
+             "upper quartile [mm] | sine RMS, worst [mm] | worst floor ratio |", "|---|---|---|---|---|---|---|---|"]
+    for name, c in rows:
+        w = c.figures
+        lines.append(f"| {name} | {c.gains['k1']:.4g} | {c.gains['k2']:.4g} | {c.gains['k3']:.4g} | "
+                     f"{w['overshoot']:.3g} | {w['steady_state_error']:.3g} | {w['rms_error']:.3g} | {c.score:.3g} |")
+    with open(out / "report.md", "a") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def write_verdict(out: Path, doc: dict, verdict: dict, cfg) -> None:
+    """Add the robustness verdict, and the axis model and gains it was proved with (``cfg``), to
+    report.json and report.md."""
+    axis, mdsc = cfg.axis, cfg.controller.mdsc
+    doc["proved_with"] = {"axis": {n: _prior(axis, n) for n in PRIOR_KEYS},
+                          "gains": {k: getattr(mdsc, k) for k in ("k1", "k2", "k3")}}
     doc["robustness"] = verdict
     (out / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     fails = [v["label"] for v in verdict.values() if not v["holds"]]
     lines = ["", "## Robustness verdict", "",
-             "MDSC with the configured gains on the identified model, over noise seeds; worst over the seeds "
+             "MDSC with the gains of `controller.yaml` on the identified model, over noise seeds; worst over the seeds "
              "against the floors (50 mm step overshoot <= 5 %, steady-state error <= 0.1 mm; 1 Hz, 50 mm sine "
              "RMS <= 0.5 mm; no fault).", "",
              "| scenario | step overshoot [%] | step steady-state error [mm] | sine RMS [mm] | faults | holds |",
