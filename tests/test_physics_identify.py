@@ -77,7 +77,7 @@ def test_force_balance_and_regulator_within_the_floors(identified):
         assert est[name].value == pytest.approx(TRUTH[name], rel=0.10), name
     assert est["load"].value == pytest.approx(TRUTH["load"], abs=1.0)
     assert est["regulator_tau"].value == pytest.approx(TRUTH["regulator_tau"], rel=0.20)
-    assert est["breakaway"].value == pytest.approx(TRUTH["breakaway"], rel=0.20)
+    assert est["breakaway"].value == pytest.approx(TRUTH["breakaway"], rel=0.05)
     for name in ("p1_offset", "p2_offset"):  # the simulated sensors have no offset
         assert abs(est[name].value) < 300.0
     assert identified.checks["force"].nrmse < 0.1 and identified.checks["force"].residual_ok

@@ -51,6 +51,7 @@ from pneuservo.model import Cylinder
 from pneuservo.plant.nonlinear import RHO0
 
 Z95 = stats.norm.ppf(0.975)
+DEPARTURE = 0.02  # s past a release's detection, fitted for its start (Identification._release)
 
 
 @dataclass(frozen=True)
@@ -289,7 +290,13 @@ class Identification:
 
         The smoothed velocity leaves the hold band about half a window early, and the force
         keeps rising after the release: the raw position, leaving its hold band by four noise
-        spreads (and staying out), dates the release to within a few samples.
+        spreads (and staying out), finds the move, some 5-10 ms late at the rig's 100-400 N/s
+        force ramps (the breakaway read +8 % from there). Just after the release the excess
+        force grows linearly, F - F_s = r (t - t0), so the piston departs as
+        r (t - t0)^3 / (6 m): t0 is the start of the cubic that fits the departure best, up to
+        DEPARTURE past the detection. Shorter holds too little of the rise above the noise
+        (5 ms read +4 % on issue 14's truth), longer leaves the cubic's range as the chamber
+        volumes and the friction move with the piston (45 ms read -5 %; 20 ms +1.1 to +1.6 %).
         """
         x = self.rec.x
         core = x[i:max(i + 1, j - self.n_win)]
@@ -298,8 +305,24 @@ class Identification:
         N = len(x)
         for k in range(max(i, j - self.n_win), min(N - 5, j + 2 * self.n_win)):
             if np.all(np.abs(x[k:k + 5] - x_hold) > band):
-                return max(k - 1, i)
+                hi = min(N, k + int(round(DEPARTURE / self.rec.dt)))
+                return self._departure(x, x_hold, max(i, k - 2 * self.n_win), hi)
         return None
+
+    @staticmethod
+    def _departure(x: np.ndarray, x_hold: float, lo: int, hi: int) -> int:
+        """The t0 in [lo, hi) whose one-sided cubic c (t - t0)^3 fits x[lo:hi] - x_hold best."""
+        d = x[lo:hi] - x_hold
+        d = d * math.copysign(1.0, d[-1])
+        n = np.arange(len(d), dtype=float)
+        best, best_sse = hi - 1, math.inf
+        for t0 in range(len(d) - 5):
+            basis = np.maximum(n - t0, 0.0) ** 3
+            c = max(float(basis @ d) / float(basis @ basis), 0.0)
+            sse = float(np.sum((d - c * basis) ** 2))
+            if sse < best_sse:
+                best, best_sse = lo + t0, sse
+        return best
 
     # --- chamber flows: valve conductance and regulator -------------------------------
 
