@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import struct
 
 import pytest
 
@@ -10,7 +11,9 @@ from hal.drivers import open_link
 from hal.rig import Rig
 from pneuservo.config.loader import load
 from pneuservo.daemon import status
+from pneuservo.daemon.commands import make_command
 from pneuservo.daemon.drive import Drive
+from pneuservo.daemon.supervisor import FaultCode
 from pneuservo.daemon.stats import LoopStats
 
 
@@ -28,19 +31,55 @@ def drive_and_rig():
     rig.close()
 
 
-def test_the_snapshot_is_raw_values_and_the_block_names_every_field(drive_and_rig):
+def test_the_snapshot_is_raw_numbers_and_the_block_names_every_field(drive_and_rig):
     drive, rig = drive_and_rig
-    snap = status.snapshot(drive, rig)
-    raw = (bool, int, float, str, list, dict, type(None))
-    assert all(isinstance(v, raw) for v in snap[0] + snap[1]), snap  # numbers, names, counts: no objects
+    numbers, text = status.snapshot(drive, rig)
+    assert all(type(v) in (bool, int, float) or isinstance(v, int) for v in numbers), numbers  # no objects
+    assert all(isinstance(v, (bool, int, float, str, list, type(None))) for v in text[0] + text[1]), text
     stats = LoopStats(0.001)
     stats.record(0, 5000, 1000, 1000, 1000, 0, 0, 0, False)
-    d = status.build(pickle.loads(pickle.dumps(snap)), stats)
-    assert set(name for name, _ in status.DRIVE) <= set(d)
-    assert set(name for name, _ in status.RIG) | set(rig.stats) <= set(d["rig"])
-    assert d["state"] == drive.state.value and d["rig"]["x"] == rig.sample.x
+    d = status.build((numbers, pickle.loads(pickle.dumps(text))), stats)
+    assert set(name for name, _, _ in status.DRIVE if not name.startswith("_")) == set(d) - {"rig", "loop"}
+    assert set(name for name, _, _ in status.RIG) | set(rig.stats) | {"refused"} == set(d["rig"])
+    assert d["state"] == drive.state.value and d["rig"]["x"] == rig.sample.x and d["rig"]["state"] == "active"
+    assert d["rig"]["refused"] == rig.refusals() and d["rig"]["frames"] == rig.stats["frames"] == 50
     assert d["loop"]["cycles"] == 1 and d["loop"]["wake_max"] == pytest.approx(5e-6)
-    assert repr(sorted(drive.status().items())) == repr(sorted((k, d[k]) for k, _ in status.DRIVE))  # nan: repr
+    assert repr(sorted(drive.status().items())) == repr(sorted((k, v) for k, v in d.items() if k not in ("rig", "loop")))
+
+
+def test_the_text_part_is_taken_only_when_it_may_have_changed(drive_and_rig):
+    drive, rig = drive_and_rig
+    snap = status.Snapshot(None)
+    assert snap.values(drive, rig)[1] is not None  # the first
+    drive.step(0.05, rig.read(), 0)
+    numbers, text = snap.values(drive, rig)
+    assert text is None and numbers[list(status._DRIVE.num_names).index("_t")] == 0.05  # the numbers are new
+    drive.command(0.05, make_command("enable"))
+    drive.step(0.051, rig.read(), 0)
+    numbers, text = snap.values(drive, rig)
+    assert text is not None and status.build((numbers, text))["state"] == "enabled"
+    assert snap.values(drive, rig)[1] is None
+    drive.supervisor.active.add(FaultCode.PRESSURE_FALLBACK)  # an active warning: no state change
+    drive.supervisor.record(0.051, FaultCode.PRESSURE_FALLBACK, "test", 1.0)
+    assert "pressure_fallback" in status.build(snap.values(drive, rig))["active_faults"]
+    rig.stats["new_counter"] = 3  # a counter added later shows up
+    assert status.build(snap.values(drive, rig))["rig"]["new_counter"] == 3
+
+
+def test_the_slot_keeps_the_text_part_while_the_numbers_change():
+    slot = status.Slot.create(4096)
+    try:
+        reader = status.Slot.attach(slot.name)
+        pack = struct.Struct("<3d")
+        assert slot.publish_numbers(pack, (1, 2.5, float("nan")), ("enabled", [1]), 1.0)
+        assert slot.publish_numbers(pack, (2, 3.5, 0.0), None, 2.0)
+        (numbers, text), t = reader.read()
+        assert numbers == (2.0, 3.5, 0.0) and text == ("enabled", [1]) and t == 2.0
+        assert not slot.publish_numbers(struct.Struct("<300d"), (0.0,) * 300, None, 3.0)  # beyond NUMBERS
+        assert reader.read()[1] == 2.0
+        reader.close()
+    finally:
+        slot.close()
 
 
 def test_the_slot_hands_the_latest_snapshot_across_processes_and_refuses_what_does_not_fit():

@@ -142,7 +142,7 @@ class Drive:
         vc = cfg.rig.valve
         self.valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell)  # control.md section 1
         self.holding = Holding(vc.hold_band, cfg.drive.dwell)
-        self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the rate
+        self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the status's rate
 
     # -- the cycle ---------------------------------------------------------------------
 
@@ -503,12 +503,6 @@ class Drive:
         """MDSC's th^, d0^, beta^, D^ (SI, control.md section 4); empty under another law."""
         est = getattr(self.controller, "estimates", None)
         return est() if est is not None else {}
-
-    def valve_rate(self) -> float:
-        """Switchings a second of the control path's valve since the last enable (0 when not enabled)."""
-        span = self.t - self._t_enable
-        active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
-        return (self.valve.switchings - self._sw0) / span if active and span > 0 else 0.0
 
     def signals(self) -> dict[str, float]:
         sig = {"x": self.x, "x_ref": self.out.x_ref, "u": self.u, "u_raw": self.u_raw, "x0": self.x0,

@@ -181,6 +181,7 @@ class LoopEnd:
         self.telemetry = telemetry  # telemetry.Ring (writer side) or None
         self.stats = stats  # a shared LoopStats (the creator's side) or None
         self.slot = slot  # the status Slot (writer)
+        self._snapshot: Any = None  # its pneuservo.daemon.status.Snapshot, made at the first status
         self.bad_commands = 0
         self.service: tuple[str, str] | None = None  # ("ready", socket path) or ("failed", reason)
         self.dropped_status = 0
@@ -253,9 +254,18 @@ class LoopEnd:
         if not self._evt.send(("event", name, time.time(), fields)):
             self.dropped_events += 1
 
-    def status(self, snap: tuple | dict) -> None:
-        """Publish the status: a pneuservo.daemon.status snapshot (raw numbers)."""
+    def status(self, snap: Any) -> None:
+        """Publish any picklable object as the status (tests; the loop publishes ``status_of``)."""
         if not self.slot.publish(snap, time.monotonic()):
+            self.dropped_status += 1
+
+    def status_of(self, drive: Any, rig: Any) -> None:
+        """Publish the drive's and the rig's status snapshot (pneuservo.daemon.status.Snapshot)."""
+        if self._snapshot is None:
+            from pneuservo.daemon.status import Snapshot
+
+            self._snapshot = Snapshot(self.slot)
+        if not self._snapshot.publish(drive, rig, time.monotonic()):
             self.dropped_status += 1
 
     def request_reload(self) -> None:

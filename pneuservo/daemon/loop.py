@@ -13,10 +13,10 @@ One cycle (Timer.wait wakes it on its absolute deadline):
     rig.write(u)         if the drive says active, else rig.safe()
     telemetry push       one record into the shared-memory ring
     commands             at most 4, answered at once (the service validated them)
-    housekeeping         10 Hz status snapshot (raw numbers, the drive's half one cycle, the
-                         rig's and the publishing the next; the service builds the block and
-                         reads the percentiles from the shared LoopStats), sd_notify, a
-                         controlled gc in idle time
+    housekeeping         10 Hz status snapshot (raw numbers into a fixed-size shared slot; the
+                         service builds the block and reads the percentiles from the shared
+                         LoopStats), the new faults and a reload request a cycle later,
+                         sd_notify, a controlled gc in idle time
     stats.record()       sleep, wake and write latency and the phases' times into fixed histograms
 Signal handlers only set flags, read once per cycle. The stop path (SIGTERM, SIGINT, the
 end of --duration, or an exception) disables the drive, writes the safe output (and one
@@ -46,7 +46,7 @@ from hal.drivers import open_link
 from hal.rig import Rig, RigState
 from pneuservo.cli.busargs import apply_bus_arguments
 from pneuservo.config.schema import Config
-from pneuservo.daemon import notify, paths, rt, status
+from pneuservo.daemon import notify, paths, rt
 from pneuservo.daemon.commands import Command, make_command
 from pneuservo.daemon.drive import Drive, DriveState
 from pneuservo.daemon.stats import LoopStats
@@ -126,6 +126,7 @@ class Loop:
         gc_on = cfg_rt.enabled and cfg_rt.gc != "default"
         gc_budget = round(cfg_rt.gc_budget * 1e9) + getattr(timer.policy, "spin_ns", 0)
         status_every = max(1, round(STATUS_PERIOD / period_s))
+        faults_phase = 1 % status_every
         notify_every = max(1, round(NOTIFY_STATUS_PERIOD / period_s))
         wd_every = max(1, round(self.watchdog / period_s)) if self.watchdog else 0
         wd_overruns = 0
@@ -134,7 +135,6 @@ class Loop:
         figures, enabled = self.figures.cycle, DriveState.ENABLED
         n = 0
         gc_due = False
-        half = None  # the status snapshot's drive half, taken one cycle before the rest
         if self.cfg.rig.backend != "sim":
             rig.flush()  # what queued on the bus while the service started: old, and not a loss
         timer.start()
@@ -187,16 +187,13 @@ class Loop:
                     self.exit_code = 1
                     self.ipc.event("service_lost")
                     break
-                # The snapshot in two halves on consecutive cycles: no cycle pays for all of it.
-                half = status.drive_values(drive)
+                self.ipc.status_of(drive, rig)  # raw numbers in a fixed-size slot (pneuservo.daemon.status)
+            if n % status_every == faults_phase:  # the rest of the 10 Hz work a cycle later: no cycle pays for all
                 if drive.fault_count != self.faults_sent:
                     self._send_faults()
                 if flags.reload:
                     flags.reload = False
                     self.ipc.request_reload()  # the service parses and validates, then sends 'reload'
-            elif half is not None:
-                self.ipc.status(status.complete(half, rig))
-                half = None
             if n % notify_every == 0 or out.state is not self.last_state:
                 self._notify_state(out)
             if wd_every and n % wd_every == 0:

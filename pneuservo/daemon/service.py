@@ -46,7 +46,6 @@ from pneuservo.errors import ConfigError
 
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
 STATS_PERIOD = 10.0  # s: the loop_stats log event
-_REFUSED = [name for name, _ in status.RIG].index("refused")
 
 
 class Service(SocketServer):
@@ -261,7 +260,7 @@ class Service(SocketServer):
         stats = self.end.stats
         if stats is not None and stats.cycles:
             st = self.end.last_status  # the bus refusals by reason, from the loop's latest snapshot
-            refused = st[1][_REFUSED] if isinstance(st, tuple) else None
+            refused = status.build(st)["rig"]["refused"] if isinstance(st, tuple) else None
             self.log.info("loop_stats", **stats.summary(), refused=refused)
 
     def write_token(self) -> None:

@@ -1,19 +1,22 @@
 """The status block of `ctl status`: raw numbers from the loop, built into a dict by the service.
 
-At 10 Hz the loop takes a snapshot: flat tuples of the raw values the tables below name,
-and the rig's counters (the drive's half one cycle, ``drive_values()``, the rest the next,
-``complete()``, so that no cycle pays for all of it), and publishes it in a shared-memory ``Slot`` (no system call,
-nothing for the service to wake up for). Nothing is formatted and no percentile is computed
-on the loop's side: the service reads the latest snapshot when a client asks and
-``build()``s the block, with the loop's statistics ('loop') from the shared-memory LoopStats
-(pneuservo.daemon.stats). The drive's command replies (``Drive.status()``) come from the
-same DRIVE table.
+At 10 Hz the loop takes a snapshot (``Snapshot.publish``, one cycle's housekeeping): the
+numbers the tables below name, read by one attrgetter each for the drive and the rig, and
+the rig's and the link's counters as they stand, packed by one precompiled struct into the
+fixed-size numbers of a shared-memory ``Slot`` (no system call, no pickle, nothing for the
+service to wake up for). The names, messages and lists (TEXT fields) change only with the
+drive's state, law, mode, target, latched or active faults or the rig's state: the snapshot
+compares those (in C) and reads and pickles the text part only when one changed. Nothing is
+formatted and no percentile is computed on the loop's side: the service reads the latest
+snapshot when a client asks and ``build()``s the block, with the loop's statistics ('loop')
+from the shared-memory LoopStats (pneuservo.daemon.stats). The drive's command replies
+(``Drive.status()``) decode the same DRIVE table.
 
-Adding a status field is one line: its name and how to read it, in DRIVE (from the Drive,
-top level of the block) or RIG (from the Rig, under 'rig'). How to read it is a dotted
-attribute path (read by one operator.attrgetter call for the whole table, in C) or, where a
-value needs a test, a function. Either runs in the loop, so it reads, never computes. Every
-counter in ``Rig.stats`` appears under 'rig' by itself.
+Adding a status field is one line: its name, how to read it and its kind, in DRIVE (from
+the Drive, top level of the block) or RIG (from the Rig, under 'rig'). A NUM, INT or FLAG
+field is a dotted attribute path; a TEXT field a path or, where a value needs a test, a
+function (a TEXT field that can change without one of the drive's keys changing must add
+its cause to ``_DRIVE_KEY``). Every counter in ``Rig.stats`` appears under 'rig' by itself.
 """
 
 from __future__ import annotations
@@ -27,45 +30,67 @@ from operator import attrgetter
 from pathlib import Path
 from typing import Any, Callable
 
+from hal.protocol.can_codec import refusals
+
 Getter = str | Callable[[Any], Any]
+NUM, INT, FLAG, TEXT = "num", "int", "flag", "text"  # how a field travels (see the module doc)
 
-DRIVE: tuple[tuple[str, Getter], ...] = (
-    ("state", "state.value"),
-    ("controller", "kind"),
-    ("mode", "gen.mode.value"),
-    ("fault", lambda d: int(d.latched.code) if d.latched is not None else 0),
-    ("fault_message", lambda d: d.latched.message if d.latched is not None else ""),
-    ("active_faults", lambda d: [r.code.name.lower() for r in d.active_faults()]),
-    ("x", "x"),
-    ("x_ref", "out.x_ref"),
-    ("target", "gen.target"),
-    ("u", "u"),
-    ("x1", "x1"),
-    ("x2", "x2"),
-    ("x3", "x3"),
-    ("motion_done", "out.motion_done"),
-    ("position_rejected", "supervisor.jump.rejected"),
+# (name, how to read it, kind). NUM, INT and FLAG fields are attribute paths, read by one
+# attrgetter into the fixed-size numbers; TEXT fields (names, messages, lists) are read and
+# written only when one of them may have changed (the drive's state, law, mode, target,
+# latched fault, active faults, the rig's state). A leading "_" is a number the service needs
+# and the block does not show.
+DRIVE: tuple[tuple[str, Getter, str], ...] = (
+    ("state", "state.value", TEXT),
+    ("controller", "kind", TEXT),
+    ("mode", "gen.mode.value", TEXT),
+    ("fault", "out.fault", INT),
+    ("fault_message", lambda d: d.latched.message if d.latched is not None else "", TEXT),
+    ("active_faults", lambda d: [r.code.name.lower() for r in d.active_faults()], TEXT),
+    ("x", "x", NUM),
+    ("x_ref", "out.x_ref", NUM),
+    ("target", "gen.target", TEXT),
+    ("u", "u", NUM),
+    ("x1", "x1", NUM),
+    ("x2", "x2", NUM),
+    ("x3", "x3", NUM),
+    ("motion_done", "out.motion_done", FLAG),
+    ("position_rejected", "supervisor.jump.rejected", INT),
     # MDSC's estimates (docs/control.md section 4.2; NaN under another law), SI
-    ("th1", "out.th1"),
-    ("th2", "out.th2"),
-    ("th3", "out.th3"),
-    ("d0", "out.d0"),
-    ("beta", "out.beta"),
-    ("D", "out.D"),
+    ("th1", "out.th1", NUM),
+    ("th2", "out.th2", NUM),
+    ("th3", "out.th3", NUM),
+    ("d0", "out.d0", NUM),
+    ("beta", "out.beta", NUM),
+    ("D", "out.D", NUM),
     # the control path's valve (pneuservo.actuation): +1 A, -1 B; switchings since start-up
-    ("valve", "out.valve"),
-    ("valve_switchings", "out.valve_switchings"),
-    ("valve_switchings_per_s", lambda d: d.valve_rate()),
+    ("valve", "out.valve", INT),
+    ("valve_switchings", "out.valve_switchings", INT),
+    ("valve_switchings_per_s", None, "rate"),  # from the next three, by switching_rate()
+    ("_t", "t", NUM),
+    ("_t_enable", "_t_enable", NUM),
+    ("_sw0", "_sw0", INT),
 )
+# What makes the TEXT fields change: compared (by identity first, in C) at every snapshot.
+_DRIVE_KEY = attrgetter("state", "kind", "gen.mode", "gen.target", "latched")
 
-RIG: tuple[tuple[str, Getter], ...] = (
-    ("x", "sample.x"),
-    ("age", "sample.age"),
-    ("state", "state.value"),
-    ("voltage", "last_voltage"),
-    ("valve", lambda r: float(r.last_valve)),
-    ("refused", lambda r: r.refusals()),  # frames refused by reason: crc, mac, replay, gap, stale, malformed, bus_error
+RIG: tuple[tuple[str, Getter, str], ...] = (
+    ("x", "sample.x", NUM),
+    ("age", "sample.age", NUM),
+    ("state", "state.value", TEXT),
+    ("voltage", "last_voltage", NUM),
+    ("valve", "last_valve", NUM),
+    # "refused", frames refused by reason (crc, mac, replay, gap, stale, malformed, bus_error),
+    # is hal.protocol.can_codec.refusals() of the link's raw counters, which travel as numbers
 )
+ACTIVE = ("enabled", "quick_stop")  # DriveState values in which the valve's rate is counted
+
+
+def switching_rate(switchings: int, sw0: int, t: float, t_enable: float, state: str) -> float:
+    """Switchings a second of the control path's valve since the last enable (0 when not enabled)."""
+    span = t - t_enable
+    return (switchings - sw0) / span if state in ACTIVE and span > 0 else 0.0
+
 
 # The SI unit of each field that has one, for `ctl status` (a field not listed is a count, a
 # flag or a name). Loop latencies ("wake_p99", ...) are in s.
@@ -82,19 +107,46 @@ def unit(section: str, name: str) -> str | None:
 
 
 class _Table:
-    """A table's getters as one attrgetter for the attribute paths and the functions apart;
-    ``names`` in the order ``values()`` returns them."""
+    """A table's NUM/INT/FLAG paths as one attrgetter (``numbers``) and its TEXT getters apart
+    (``text``, paths by one attrgetter too)."""
 
-    def __init__(self, table: tuple[tuple[str, Getter], ...]) -> None:
-        paths = [(n, g) for n, g in table if isinstance(g, str)]
-        funcs = [(n, g) for n, g in table if not isinstance(g, str)]
-        self.names = tuple(n for n, _ in paths + funcs)
-        get = attrgetter(*(g for _, g in paths)) if paths else (lambda obj: ())
-        self._paths = get if len(paths) != 1 else (lambda obj: (get(obj),))
+    def __init__(self, table: tuple[tuple[str, Getter, str], ...]) -> None:
+        nums = [(n, g, k) for n, g, k in table if k in (NUM, INT, FLAG)]
+        texts = [(n, g) for n, g, k in table if k == TEXT]
+        self.table = table
+        self.num_names = tuple(n for n, _, _ in nums)
+        self.ints = frozenset(n for n, _, k in nums if k == INT)
+        self.flags = frozenset(n for n, _, k in nums if k == FLAG)
+        self.numbers = _getter([g for _, g, _ in nums])
+        paths = [(n, g) for n, g in texts if isinstance(g, str)]
+        funcs = [(n, g) for n, g in texts if not isinstance(g, str)]
+        self.text_names = tuple(n for n, _ in paths + funcs)
+        self._paths = _getter([g for _, g in paths])
         self._funcs = tuple(g for _, g in funcs)
 
-    def values(self, obj: Any) -> tuple:
+    def text(self, obj: Any) -> tuple:
         return self._paths(obj) + tuple([f(obj) for f in self._funcs])
+
+    def decode(self, numbers: tuple, text: tuple) -> dict[str, Any]:
+        """The fields in table order, from the raw numbers and texts."""
+        got = dict(zip(self.text_names, text))
+        for name, v in zip(self.num_names, numbers):
+            got[name] = int(v) if name in self.ints else bool(v) if name in self.flags else v
+        out = {}
+        for name, _, kind in self.table:
+            if kind == "rate":
+                out[name] = switching_rate(got["valve_switchings"], got["_sw0"], got["_t"], got["_t_enable"],
+                                           got["state"])
+            elif not name.startswith("_"):
+                out[name] = got[name]
+        return out
+
+
+def _getter(paths: list[str]) -> Callable[[Any], tuple]:
+    if not paths:
+        return lambda obj: ()
+    get = attrgetter(*paths)
+    return get if len(paths) > 1 else (lambda obj: (get(obj),))
 
 
 _DRIVE = _Table(DRIVE)
@@ -103,30 +155,58 @@ _RIG = _Table(RIG)
 
 def drive_dict(drive: Any) -> dict[str, Any]:
     """The drive's part of the status, as its command replies carry it."""
-    return dict(zip(_DRIVE.names, _DRIVE.values(drive)))
+    return _DRIVE.decode(_DRIVE.numbers(drive), _DRIVE.text(drive))
 
 
-def drive_values(drive: Any) -> tuple:
-    """The drive's half of a snapshot (the loop takes it one cycle before the rest)."""
-    return _DRIVE.values(drive)
+class Snapshot:
+    """The loop's side: at 10 Hz, the raw numbers (one attrgetter for the drive, one for the
+    rig, the rig's and the link's counters as they are, all packed in one C call into the
+    slot's fixed-size numbers), and the TEXT fields with the counters' names only when they
+    may have changed (pickled then, at a state change or a fault, never in steady state)."""
 
+    def __init__(self, slot: "Slot") -> None:
+        self.slot = slot
+        self._key: tuple | None = None
+        self._active: set = set()
+        self._shape: tuple[int, int] = (-1, -1)
+        self._pack: struct.Struct | None = None
 
-def complete(drive: tuple, rig: Any) -> tuple:
-    """A whole snapshot from the drive's half: (drive values, rig values, rig counters), raw."""
-    return drive, _RIG.values(rig), rig.stats
+    def values(self, drive: Any, rig: Any) -> tuple[tuple, tuple | None]:
+        """(numbers, the text part or None when it is unchanged)."""
+        counters, link = rig.stats, rig.link.stats
+        numbers = _DRIVE.numbers(drive) + _RIG.numbers(rig) + tuple(counters.values()) + tuple(link.values())
+        key = _DRIVE_KEY(drive) + (rig.state,)
+        active = drive.supervisor.active
+        shape = (len(counters), len(link))  # counters are only ever added: a new one changes the length
+        if key == self._key and active == self._active and shape == self._shape:
+            return numbers, None
+        self._key, self._active, self._shape = key, set(active), shape
+        self._pack = struct.Struct(f"<{len(numbers)}d")
+        return numbers, (_DRIVE.text(drive), _RIG.text(rig), tuple(counters), tuple(link))
+
+    def publish(self, drive: Any, rig: Any, t: float) -> bool:
+        """Write the snapshot taken at monotonic time ``t``; False if it does not fit."""
+        numbers, text = self.values(drive, rig)
+        return self.slot.publish_numbers(self._pack, numbers, text, t)
 
 
 def snapshot(drive: Any, rig: Any) -> tuple:
-    """The loop's side at once: (drive values, rig values, rig counters), raw."""
-    return complete(_DRIVE.values(drive), rig)
+    """A whole snapshot at once, as the service reads it back: (numbers, text part)."""
+    return Snapshot(None).values(drive, rig)  # type: ignore[arg-type]
 
 
 def build(snap: tuple, stats: Any = None) -> dict[str, Any]:
-    """The service's side: the status block from a snapshot and the loop's LoopStats (or a
-    reader attached to it); without stats, no 'loop' entry."""
-    drive, rig, counters = snap
-    d = dict(zip(_DRIVE.names, drive))
-    d["rig"] = {**dict(zip(_RIG.names, rig)), **counters}
+    """The service's side: the status block from a snapshot (numbers, text part) and the
+    loop's LoopStats (or a reader attached to it); without stats, no 'loop' entry."""
+    numbers, (drive_text, rig_text, counter_names, link_names) = snap
+    nd, nr = len(_DRIVE.num_names), len(_RIG.num_names)
+    d = _DRIVE.decode(numbers[:nd], drive_text)
+    rig = _RIG.decode(numbers[nd:nd + nr], rig_text)
+    counters = numbers[nd + nr:nd + nr + len(counter_names)]
+    link = dict(zip(link_names, (int(v) for v in numbers[nd + nr + len(counter_names):])))
+    rig["refused"] = refusals(link)
+    rig.update(zip(counter_names, (int(v) for v in counters)))
+    d["rig"] = rig
     if stats is not None:
         d["loop"] = stats.brief()
     return d
@@ -135,23 +215,28 @@ def build(snap: tuple, stats: Any = None) -> dict[str, Any]:
 class Slot:
     """The latest status snapshot in shared memory: one writer (the loop), readers anywhere.
 
-    The writer makes the sequence count odd, writes the pickle, its length and the time,
-    and makes the count even again; a reader that sees an odd count, or a count that changed
-    while it copied, reads again (a seqlock). A snapshot larger than the slot is refused and
-    counted by the caller. Created by the loop, attached read-only by name."""
+    Two parts: up to NUMBERS float64s at a fixed place (the loop's snapshot: ``publish_numbers``)
+    and a pickle after them (its text part, written only when given; or a whole object by
+    ``publish``, with no numbers). The writer makes the sequence count odd, writes, and makes
+    it even again; a reader that sees an odd count, or a count that changed while it copied,
+    reads again (a seqlock). A snapshot larger than the slot is refused and counted by the
+    caller. Created by the loop, attached read-only by name."""
 
-    HEADER = struct.Struct("<qdQ")  # sequence, time (CLOCK_MONOTONIC, s), length
+    HEADER = struct.Struct("<qdQQ")  # sequence, time (CLOCK_MONOTONIC, s), pickle length, numbers
+    NUMBERS = 256
 
     def __init__(self, shm: shared_memory.SharedMemory | None, buf: Any, name: str) -> None:
         self._shm, self._buf, self.name = shm, buf, name
-        self.capacity = len(buf) - self.HEADER.size
+        self._text_at = self.HEADER.size + 8 * self.NUMBERS
+        self.capacity = len(buf) - self._text_at
         self._seq = 0
+        self._text_len = 0
 
     @classmethod
     def create(cls, size: int = 1 << 16) -> "Slot":
         shm = shared_memory.SharedMemory(create=True, size=size)
         os.chmod(Path("/dev/shm") / shm.name.lstrip("/"), 0o640)  # readable as the telemetry ring is
-        cls.HEADER.pack_into(shm.buf, 0, 0, 0.0, 0)
+        cls.HEADER.pack_into(shm.buf, 0, 0, 0.0, 0, 0)
         return cls(shm, shm.buf, shm.name.lstrip("/"))
 
     @classmethod
@@ -164,32 +249,46 @@ class Slot:
             os.close(fd)
         return cls(None, m, name)
 
-    def publish(self, snap: Any, t: float) -> bool:
-        """Write ``snap`` (taken at monotonic time ``t``); False if it does not fit."""
-        data = pickle.dumps(snap, protocol=pickle.HIGHEST_PROTOCOL)
-        n = len(data)
-        if n > self.capacity:
+    def publish(self, obj: Any, t: float) -> bool:
+        """Write any picklable ``obj`` (taken at monotonic time ``t``) alone; False if it does not fit."""
+        return self._write(None, (), pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL), t)
+
+    def publish_numbers(self, pack: struct.Struct, numbers: tuple, text: Any, t: float) -> bool:
+        """Write ``numbers`` by ``pack`` and, if ``text`` is not None, the text part; else the
+        text part written last stays. False if it does not fit."""
+        data = None if text is None else pickle.dumps(text, protocol=pickle.HIGHEST_PROTOCOL)
+        return self._write(pack, numbers, data, t)
+
+    def _write(self, pack: struct.Struct | None, numbers: tuple, data: bytes | None, t: float) -> bool:
+        if len(numbers) > self.NUMBERS or (data is not None and len(data) > self.capacity):
             return False
         buf, h = self._buf, self.HEADER
         seq = self._seq + 1
         struct.pack_into("<q", buf, 0, seq)  # odd: being written
-        buf[h.size:h.size + n] = data
+        if pack is not None:
+            pack.pack_into(buf, h.size, *numbers)
+        if data is not None:
+            self._text_len = len(data)
+            buf[self._text_at:self._text_at + len(data)] = data
         self._seq = seq + 1
-        h.pack_into(buf, 0, seq + 1, t, n)
+        h.pack_into(buf, 0, seq + 1, t, self._text_len, len(numbers))
         return True
 
     def read(self) -> tuple[Any, float] | None:
-        """(the latest snapshot, its time), or None if none was published yet."""
+        """(the latest snapshot, its time), or None if none was published yet: the object given
+        to ``publish``, or (numbers, text part) of ``publish_numbers``."""
         buf, h = self._buf, self.HEADER
         for _ in range(1000):
-            seq, t, n = h.unpack_from(buf, 0)
+            seq, t, n, count = h.unpack_from(buf, 0)
             if seq == 0:
                 return None
             if seq % 2:
                 continue
-            data = bytes(buf[h.size:h.size + n])
+            numbers = struct.unpack_from(f"<{count}d", buf, h.size)
+            data = bytes(buf[self._text_at:self._text_at + n])
             if h.unpack_from(buf, 0)[0] == seq:
-                return pickle.loads(data), t  # noqa: S301 - the loop's own pickle
+                obj = pickle.loads(data)  # noqa: S301 - the loop's own pickle
+                return (obj if not count else (numbers, obj)), t
         return None
 
     def close(self) -> None:
