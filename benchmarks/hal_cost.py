@@ -58,9 +58,13 @@ def codec_rows(n: int) -> list[Row]:
     cmd_sig = {"CRC": 0, "Counter": 1, "Timestamp": 0.5, "MAC": 0, "Valve": 1, "Enable": 1, "Voltage": 5.0, "Seq": 7}
     s_pc, s_dsp = SerialCodec(0x100, 1, "pc"), SerialCodec(0x100, 1, "dsp")
     wires = [s_dsp.encode(SensorFrame(k, 0.1, 2e5, 3e5)) for k in range(n)]
+    layout, to_values, _ = pc.entries["CommandFrame"].layouts[None]
+    cmd_values = [to_values(c) for c in cmds]
     rows = [
         timed("decode SensorFrame (CanCodec, E2E checked)", n, lambda i: pc.decode(*frames[i])),
         timed("encode CommandFrame (CanCodec, counter+CRC)", n, lambda i: pc.encode(cmds[i])),
+        timed("  pack CommandFrame's signals (Layout.pack)", n, lambda i: layout.pack(cmd_values[i])),
+        timed("  ref: the same field by field (Layout.pack_fields)", n, lambda i: layout.pack_fields(cmd_values[i])),
         timed("  ref: cantools decode SensorFrame (no E2E)", n, lambda i: sensor_db.decode(frames[i][1], False)),
         timed("  ref: cantools encode CommandFrame (no E2E)", n, lambda i: cmd_db.encode(cmd_sig)),
         timed("serial: feed one SensorFrame (COBS+CRC16+CAN)", n, lambda i: s_pc.feed(wires[i])),

@@ -123,6 +123,29 @@ def test_compiled_layout_matches_cantools(msg: Message) -> None:
     assert ref["Counter"] == codec.tx_counter and ref["MAC"] == 0
 
 
+ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**40, 2**40))
+
+
+@given(st.data())
+def test_the_fast_pack_is_the_field_by_field_pack(data: st.DataObject) -> None:
+    """Every layout's pack (the plain unsigned ones take a fast path) gives the bits, or the
+    refusal, of packing field by field, in range or not, NaN and infinities included."""
+    codec = CanCodec(0x100, 0)
+    for entry in codec.entries.values():
+        for layout, _, _ in entry.layouts.values():
+            values = data.draw(st.lists(ANY_FLOAT, min_size=len(layout.fields), max_size=len(layout.fields)))
+            for strict in (True, False):
+                try:
+                    want: object = layout.pack_fields(values, strict)
+                except (ValueError, OverflowError) as exc:
+                    want = type(exc)
+                try:
+                    got: object = layout.pack(values, strict)
+                except (ValueError, OverflowError) as exc:
+                    got = type(exc)
+                assert got == want, (entry.name, values, strict)
+
+
 def test_scaling_and_limits_on_the_wire() -> None:
     pc, dsp = pair(node=0)
     arb, data = dsp.encode(SensorFrame(9, 1.02, 1e6, 0.0, Status.END_STOP))

@@ -142,6 +142,22 @@ class Layout:
         self._fast = len(self._plain) == len(self.fields)
 
     def pack(self, values: Sequence[float], strict: bool = True) -> int:
+        if strict and self._fast:  # the command frame: unsigned scaled integers, every cycle
+            try:
+                raw = 0
+                for (shift, mask, scale, offset, lo, hi, _), v in zip(self._plain, values):
+                    r = round((v - offset) / scale)
+                    if r < lo or r > hi:
+                        break
+                    raw |= r << shift
+                else:
+                    return raw
+            except (ValueError, OverflowError, TypeError):  # NaN, inf, not a number
+                pass
+        return self.pack_fields(values, strict)  # which names the field that is out of range
+
+    def pack_fields(self, values: Sequence[float], strict: bool = True) -> int:
+        """``pack`` field by field, each with its own checks and message (and saturation)."""
         raw = 0
         for f, v in zip(self.fields, values):
             raw |= f.pack(v, strict)
