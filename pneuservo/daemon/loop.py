@@ -135,6 +135,7 @@ class Loop:
         figures, enabled = self.figures.cycle, DriveState.ENABLED
         n = 0
         gc_due = False
+        coded, state_code = None, 0.0  # the drive state whose telemetry code is state_code
         if self.cfg.rig.backend != "sim":
             rig.flush()  # what queued on the bus while the service started: old, and not a loss
         timer.start()
@@ -164,9 +165,11 @@ class Loop:
                 rig.safe()
             c3 = clock()
             figures(out.state is enabled, sample.x - out.x_ref)
+            if out.state is not coded:  # a plain Enum's hash is Python code: look it up on a change only
+                coded, state_code = out.state, STATE_CODES[out.state]
             if push is not None:
                 push(t, out.x_ref, sample.x, out.x1, out.x2, out.x3, out.u if out.active else 0.0,
-                     rig.last_voltage, float(rig.last_valve), sample.p1, sample.p2, STATE_CODES[out.state], float(out.fault),
+                     rig.last_voltage, float(rig.last_valve), sample.p1, sample.p2, state_code, float(out.fault),
                      timer.latency * 1e-9, (c1 - c0) * 1e-9, (c2 - c1) * 1e-9, (c3 - c2) * 1e-9,
                      float(timer.overruns), out.th1, out.th2, out.th3, out.d0, out.beta, out.D,
                      float(out.valve_switchings))

@@ -157,10 +157,10 @@ _DSP_FLAGS = tuple((int(flag), code) for flag, code in (
     (Status.END_STOP, FaultCode.DSP_END_STOP), (Status.REBOOTED, FaultCode.DSP_REBOOTED),
     (Status.CMD_REJECTED, FaultCode.DSP_CMD_REJECTED)))
 _REBOOTED, _SENSOR_FAULT = int(Status.REBOOTED), int(Status.SENSOR_FAULT)
+_DSP_MASK = sum(flag for flag, _ in _DSP_FLAGS)
 
 
-def _finite(v: float) -> bool:
-    return v == v and v != math.inf and v != -math.inf
+_finite = math.isfinite  # in C: a Python function here was 8 calls a cycle
 
 
 class Supervisor:
@@ -261,47 +261,53 @@ class Supervisor:
         go into the history.
         """
         c = self.cfg
-        worst: FaultRecord | None = None
         x = sample.x
         age = sample.age
-        worst = self._cond(worst, FaultCode.SENSOR_STALE, age > c.sensor_timeout, t, age)
+        stale = age > c.sensor_timeout
         bad = not _finite(x) or (sample.fresh and not sample.valid)
-        worst = self._cond(worst, FaultCode.SENSOR_RANGE, bad, t, x)
         p = sample.p1 if sample.p1 > sample.p2 else sample.p2
-        worst = self._cond(worst, FaultCode.PRESSURE, p > c.p_max, t, p)
         status = int(sample.status)
         if not self._started:
             # the first frames after power-up carry REBOOTED: that boot is not a fault
             self._started = True
             if status & _REBOOTED:
                 self.active.add(FaultCode.DSP_REBOOTED)
-        for flag, code in _DSP_FLAGS:
-            worst = self._cond(worst, code, bool(status & flag), t, 0.0)
         dsp_sensor = bool(status & _SENSOR_FAULT) and not bad
-        worst = self._cond(worst, FaultCode.DSP_SENSOR_FAULT, dsp_sensor, t, 0.0)
-        worst = self._cond(worst, FaultCode.DSP_FAULT, dsp_fault != 0, t, float(dsp_fault))
         hb = heartbeat_age > c.heartbeat_timeout
-        worst = self._cond(worst, FaultCode.DSP_HEARTBEAT, hb, t, heartbeat_age)
         jumped = self.jump.persists
-        worst = self._cond(worst, FaultCode.POSITION_JUMP, jumped, t, self._jump_d)
         xm = x if self._accepted else x1
         # while enabled only: enable is refused outside, so every excursion is a rising edge
         outside = enabled and _finite(xm) and not (c.x_min - c.x_margin <= xm <= c.x_max + c.x_margin)
-        worst = self._cond(worst, FaultCode.END_POSITION, outside, t, xm)
         e = x_ref - xm
-        worst = self._cond(worst, FaultCode.FOLLOWING_ERROR, self._following(t, e, enabled), t, e)
+        following = self._following(t, e, enabled)
         st = self.stuck
         stuck = st.update(t, x, sample.fresh, enabled, v_ref, self.dt)
-        worst = self._cond(worst, FaultCode.SENSOR_STUCK, stuck, t, t - st.since)
         lim = self.limits
         osc = self.osc.update(t, e, u, lim.u_min, lim.u_max, enabled and _finite(e))
-        worst = self._cond(worst, FaultCode.OSCILLATION, osc, t, e)
         nf = 0.0 if _finite(x1) and _finite(x2) and _finite(x3) else 1.0
         if enabled and not _finite(u):
             nf = 2.0
-        worst = self._cond(worst, FaultCode.NOT_FINITE, nf != 0.0, t, nf)
         n = self._overrun_count(t, overruns)
-        worst = self._cond(worst, FaultCode.OVERRUN_RATE, n > c.overrun_max, t, float(n))
+        over = n > c.overrun_max
+        if not (self.active or stale or bad or p > c.p_max or status & _DSP_MASK or dsp_sensor or dsp_fault or hb
+                or jumped or outside or following or stuck or osc or nf or over):
+            return None  # nothing to track this cycle (the usual one): no condition is on, none was
+        cond = self._cond
+        worst = cond(None, FaultCode.SENSOR_STALE, stale, t, age)
+        worst = cond(worst, FaultCode.SENSOR_RANGE, bad, t, x)
+        worst = cond(worst, FaultCode.PRESSURE, p > c.p_max, t, p)
+        for flag, code in _DSP_FLAGS:
+            worst = cond(worst, code, bool(status & flag), t, 0.0)
+        worst = cond(worst, FaultCode.DSP_SENSOR_FAULT, dsp_sensor, t, 0.0)
+        worst = cond(worst, FaultCode.DSP_FAULT, dsp_fault != 0, t, float(dsp_fault))
+        worst = cond(worst, FaultCode.DSP_HEARTBEAT, hb, t, heartbeat_age)
+        worst = cond(worst, FaultCode.POSITION_JUMP, jumped, t, self._jump_d)
+        worst = cond(worst, FaultCode.END_POSITION, outside, t, xm)
+        worst = cond(worst, FaultCode.FOLLOWING_ERROR, following, t, e)
+        worst = cond(worst, FaultCode.SENSOR_STUCK, stuck, t, t - st.since)
+        worst = cond(worst, FaultCode.OSCILLATION, osc, t, e)
+        worst = cond(worst, FaultCode.NOT_FINITE, nf != 0.0, t, nf)
+        worst = cond(worst, FaultCode.OVERRUN_RATE, over, t, float(n))
         return worst
 
     def _following(self, t: float, e: float, enabled: bool) -> bool:
