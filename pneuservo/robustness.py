@@ -126,8 +126,10 @@ def _faults(cfg: Config, run: batch.BatchRun, i: int, x0: float) -> list[str]:
 
 
 def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, controller: str,
-             seeds: Sequence[int], estimator: str = "auto") -> dict[str, Result]:
-    """One batch: every (scenario, seed) column of ``case`` with ``controller``."""
+             seeds: Sequence[int], estimator: str = "auto", feedback: str = "estimated") -> dict[str, Result]:
+    """One batch: every (scenario, seed) column of ``case`` with ``controller``; ``feedback``
+    "ideal" feeds the true states instead (benchmarks/mismatch_bounds.py: law or estimator?).
+    """
     scen, params = [], {}
     rows = [(m, seed) for m in mismatches for seed in seeds]
     truths = [m.truth(cfg) for m, _ in rows]
@@ -137,7 +139,7 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
             nominal = getattr(nominal, part)
         params[path] = [t.get(path, nominal) for t in truths]
     for _, seed in rows:
-        scen.append(Scenario(controller=controller, plant="nonlinear", feedback="estimated",
+        scen.append(Scenario(controller=controller, plant="nonlinear", feedback=feedback,
                              trajectory=case.trajectory, duration=case.duration, seed=seed,
                              overrides=(("estimator.kind", estimator),)))
     res = batch.run(cfg, scen, params, record=RECORD)

@@ -22,7 +22,7 @@ from pneuservo.plant.linear import LinearPlant
 from test_control_dsc import COEFFS, DT, LIMITS, closed_loop, rms_second_half, sine, step
 
 FW = lambda t: 5.0 + 5.0 * math.sin(5 * math.pi * t)  # noqa: E731  (N, the paper's Fig. 5)
-NO_ADAPTATION = MDSCGains(k3=DSCGains().k3, gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, gamma_beta=0.0, gamma_D=0.0)
+NO_ADAPTATION = MDSCGains(k1=DSCGains().k1, k2=DSCGains().k2, k3=DSCGains().k3, gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, gamma_beta=0.0, gamma_D=0.0)
 
 
 def mdsc(gains: MDSCGains | None = None) -> MDSC:
@@ -46,12 +46,15 @@ def test_5hz_sine_with_k1_40pc_low_mdsc_error_below_0p5_dsc():
     dsc_rms = rms_second_half(closed_loop(DSC(COEFFS, DSCGains(), LIMITS), sine(5.0), plant=plant)[0])
     mdsc_rms = rms_second_half(closed_loop(mdsc(), sine(5.0), plant=plant)[0])
     assert mdsc_rms <= 0.5 * dsc_rms
-    assert mdsc_rms <= 0.35 * dsc_rms  # measured 2.09 mm against 7.43 mm: 0.28 (0.187 before d0^, which trades against beta^ here)
+    # measured 3.34 mm against 7.43 mm: 0.45 (0.28 at k1 = k2 = 100: the braking margin of k1 = 50, mdsc.py, costs 5 Hz)
+    assert mdsc_rms <= 0.47 * dsc_rms
 
 
 def test_nominal_sine_tracking_is_kept():
-    assert rms_second_half(closed_loop(mdsc(), sine(1.6))[0]) < 0.2e-3  # measured 0.140 mm
-    assert rms_second_half(closed_loop(mdsc(), sine(5.0))[0]) < 2e-3  # measured 1.50 mm (DSC: 1.67)
+    # measured 0.256 mm (0.140 at k1 = k2 = 100, DSC 0.153: k1 = 50 trades it for the braking margin, mdsc.py)
+    assert rms_second_half(closed_loop(mdsc(), sine(1.6))[0]) < 0.28e-3
+    # measured 2.49 mm (1.50 at k1 = k2 = 100; DSC 1.67): the same trade
+    assert rms_second_half(closed_loop(mdsc(), sine(5.0))[0]) < 2.7e-3
 
 
 def test_reduces_to_dsc_without_adaptation():
@@ -99,9 +102,10 @@ def test_projection_holds_under_a_hostile_run():
 
 
 def test_beta_stops_winding_up_under_saturation():
-    g = dataclasses.replace(MDSCGains(), gamma_beta=1e-3, gamma_theta=(0.0, 0.0, 0.0), gamma_D=0.0, gamma_0=0.0)
+    g = dataclasses.replace(MDSCGains(), k1=100.0, k2=100.0, gamma_beta=1e-3, gamma_theta=(0.0, 0.0, 0.0),
+                            gamma_D=0.0, gamma_0=0.0)
     ctrl = mdsc(g)
-    # A blocked piston 0.2 m behind the reference: ubar = k3 2000 m/s^3 > 0 and S3 = -2000 m/s^2,
+    # A blocked piston 0.2 m behind the reference: S3 = -k1 k2 0.2 m = -2000 m/s^2, ubar = k3 2000 m/s^3 > 0,
     # so beta^' = -g ubar S3 > 0 would raise the saturated u further.
     ctrl.reset(0.0, 0.0, 0.0, Reference(0.2))
     beta0 = ctrl.beta

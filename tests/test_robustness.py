@@ -96,3 +96,15 @@ def test_position_only_mdsc_meets_issue_10s_kalman_floors_on_the_nominal_plant()
     floors = {c.text: c for c in rb.claims(results) if c.scenario == rb.KALMAN and "paper's claim" not in c.text}
     assert len(floors) == 5 and all(len(c.values) == 8 for c in floors.values())
     assert all(c.holds for c in floors.values()), {t: c.worst for t, c in floors.items()}
+
+
+def test_mass_half_miss_is_the_estimators_not_the_laws():
+    """benchmarks/mismatch_bounds.py's finding, on seed 0: the same law on the moving mass x0.5
+    tracks the 1 Hz sine within the 1 mm floor on the true states (0.26 mm), and not on the
+    pressure-aided estimates built for the model's 1 kg (3.3-4 mm, a relay limit cycle)."""
+    cfg = config.load()
+    _, sine = rb.cases()
+    mm = [rb.scenario("mass_x0.5")]
+    ideal = rb.run_case(cfg, mm, sine, "mdsc", [0], feedback="ideal")["mass_x0.5"].metrics["rms_error"][0]
+    est = rb.run_case(cfg, mm, sine, "mdsc", [0])["mass_x0.5"].metrics["rms_error"][0]
+    assert ideal < 0.5e-3 < 1e-3 < est

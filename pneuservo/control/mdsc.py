@@ -70,8 +70,22 @@ class MDSCGains(DSCGains):
     (the paper's claim is 2 %) and settled within 0.1 mm on 7 of 8 seeds (worst 0.132 mm);
     with 150: overshoot 1.21 % worst, steady-state error 0.055 mm worst, 1 Hz 50 mm sine
     0.174 mm RMS worst, and the linear claims hold (`pneuservo paper`).
+
+    k1 = 50 /s, k2 = 150 /s (DSC keeps 100, 100): the mismatch bench (`pneuservo robustness`,
+    benchmarks/mismatch_bounds.py). A 50 mm step is a large-signal move: u saturates, and the
+    position surface asks for braking when |S1| = x2/k1, i.e. 1/k1 s of travel ahead. Braking
+    needs the valve reversed and chamber 2 filled through the 30 ms regulator, and the heavier
+    the piston the longer it takes: with true states, moving mass x2 overshot 20.5 % at k1 = 100,
+    12.5 % at 70 and 0.3 % at 50; K_v x0.5 4.0 % -> 0.2 %. No adaptation rate replaces that
+    margin (beta^ 100 times faster: 14.6 %; k3 = 400: 16.3 %), it is the braking authority's.
+    k2 = 150 buys back the stiffness k1 k2 [1/s^2] at rest (sticking friction is held by
+    x3d = -k1 k2 S1): at 50/100 the nominal step settled 0.083 mm off (worst of seeds 0-7),
+    at 50/150 0.072 mm, and the loads 100 mm from the enable position gain most
+    (Fw = 5 + 5 sin(5 pi t) N: MDSC/DSC 0.26 -> 0.09).
     """
 
+    k1: float = spec(50.0, gt=0, le=1e6, unit="1/s", doc="position surface gain")
+    k2: float = spec(150.0, gt=0, le=1e6, unit="1/s", doc="velocity surface gain")
     k3: float = spec(150.0, gt=0, le=1e6, unit="1/s", doc="acceleration surface gain")
 
     gamma_theta: tuple[float, float, float] = spec((0.0, 0.0, 0.0), ge=0, le=1e12, doc="adaptation gains g_1..g_3")
