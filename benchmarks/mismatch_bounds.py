@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
               "| scenario | estimated states | true states |", "|---|---|---|"]
     lines += [f"| {k} | {beta_drift(k, 'estimated'):.2f} | {beta_drift(k, 'ideal'):.2f} |" for k in BETA_KEYS]
     text = (f"# What bounds the mismatch misses\n\n`python -m benchmarks.mismatch_bounds --seeds {args.seeds}` "
-            f"({time.perf_counter() - start:.0f} s). MDSC, worst over seeds {args.seeds} "
+            f"({time.perf_counter() - start:.0f} s). MDSC, worst over seeds {args.seeds}"
             ".\n\n" + "\n".join(lines) + "\n")
     if args.out:
         args.out.write_text(text)

@@ -75,9 +75,11 @@ class MDSCGains(DSCGains):
     benchmarks/mismatch_bounds.py). A 50 mm step is a large-signal move: u saturates, and the
     position surface asks for braking when |S1| = x2/k1, i.e. 1/k1 s of travel ahead. Braking
     needs the valve reversed and chamber 2 filled through the 30 ms regulator, and the heavier
-    the piston the longer it takes: with true states, moving mass x2 overshot 20.5 % at k1 = 100,
-    12.5 % at 70 and 0.3 % at 50; K_v x0.5 4.0 % -> 0.2 %. No adaptation rate replaces that
-    margin (beta^ 100 times faster: 14.6 %; k3 = 400: 16.3 %), it is the braking authority's.
+    the piston the longer it takes: with true states (worst of seeds 0-7), moving mass x2
+    overshot 20.5 % at k1 = k2 = 100, and with k2 = 150 12.4 % at k1 = 70, 9.4 % at 60, 2.7 % at
+    50; K_v x0.5 4.1 % -> 1.0 %. No adaptation rate replaces that margin (beta^ 100 times
+    faster: 15.1 %; k3 = 400: 16.3 %), it is the braking authority's (docs/control.md 4.3).
+    The price is sine tracking on the linear plant: 1.6 Hz 0.14 -> 0.26 mm, 5 Hz 1.50 -> 2.49 mm.
     k2 = 150 buys back the stiffness k1 k2 [1/s^2] at rest (sticking friction is held by
     x3d = -k1 k2 S1): at 50/100 the nominal step settled 0.083 mm off (worst of seeds 0-7),
     at 50/150 0.072 mm, and the loads 100 mm from the enable position gain most
