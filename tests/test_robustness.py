@@ -98,13 +98,14 @@ def test_position_only_mdsc_meets_issue_10s_kalman_floors_on_the_nominal_plant()
     assert all(c.holds for c in floors.values()), {t: c.worst for t, c in floors.items()}
 
 
-def test_mass_half_miss_is_the_estimators_not_the_laws():
-    """benchmarks/mismatch_bounds.py's finding, on seed 0: the same law on the moving mass x0.5
-    tracks the 1 Hz sine within the 1 mm floor on the true states (0.26 mm), and not on the
-    pressure-aided estimates built for the model's 1 kg (3.3-4 mm, a relay limit cycle)."""
-    cfg = config.load()
+def test_the_law_meets_the_mass_half_sine_floor_on_consistent_states():
+    """benchmarks/mismatch_bounds.py's finding, on seed 0: on the moving mass x0.5 the law tracks
+    the 1 Hz sine within the 1 mm floor on the true states (0.26 mm) and on the pressure-aided
+    estimates built for the true mass (0.32 mm); the bench's miss (3.3-4 mm, a relay) is the
+    estimator's x3 = F / m with the model's 1 kg (docs/control.md section 4.3)."""
     _, sine = rb.cases()
     mm = [rb.scenario("mass_x0.5")]
-    ideal = rb.run_case(cfg, mm, sine, "mdsc", [0], feedback="ideal")["mass_x0.5"].metrics["rms_error"][0]
-    est = rb.run_case(cfg, mm, sine, "mdsc", [0])["mass_x0.5"].metrics["rms_error"][0]
-    assert ideal < 0.5e-3 < 1e-3 < est
+    ideal = rb.run_case(config.load(), mm, sine, "mdsc", [0], feedback="ideal")
+    told = rb.run_case(config.load(None, ["axis.cylinder.mass=0.5"]), mm, sine, "mdsc", [0])
+    assert ideal["mass_x0.5"].metrics["rms_error"][0] < 0.5e-3
+    assert told["mass_x0.5"].metrics["rms_error"][0] < 1e-3
