@@ -27,7 +27,8 @@ TRUTH = [
 
 
 def _args(out, *extra):
-    argv = ["commission", "--out", str(out), "--no-realtime"]
+    # Its own command socket: another daemon on the machine may hold the default one.
+    argv = ["commission", "--out", str(out), "--no-realtime", "--set", f"daemon.socket={out}/commission.sock"]
     for s in TRUTH:
         argv += ["--set", s]
     return argv + list(extra)
