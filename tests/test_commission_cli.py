@@ -75,8 +75,11 @@ def test_the_gains_are_tuned_on_the_model_and_written_for_the_daemon(commissione
     g = doc["gains"]
     assert section["controller"]["mdsc"] == g["chosen"] == doc["proved_with"]["gains"]
     assert g["candidates"] > 1
-    if "tuned" in g:  # tuned only when it scores lower on the model than the configured gains
-        assert g["tuned"]["score"] < g["configured"]["score"]
+    def rank(c):
+        return c["failed"], math.inf if c["score"] is None else c["score"]
+
+    if "tuned" in g:  # tuned only when it ranks lower on the model than the configured gains
+        assert rank(g["tuned"]) < rank(g["configured"])
     sets = [f"controller.mdsc.{k}={v}" for k, v in g["chosen"].items()]
     cfg = with_axis_file(config_mod.load(None, [*TRUTH, *sets]), out / "axis.yaml")
     assert cfg.controller.mdsc.k1 == g["chosen"]["k1"]

@@ -9,15 +9,17 @@ the floors, over ``SEEDS`` (noise seeds kept apart from the proof's 0-3, so the 
 "identified model" scenario is not the data the gains were picked on). It is one batch per case
 (every candidate and seed a column), with the daemon's supervisor replayed on every column.
 
-A candidate's score is its worst floor ratio: the largest of (value / bound) over the floors,
-with the step's overshoot and the sine's RMS error at their worst over the seeds, and the step's
-steady-state error at its upper quartile over them: where stick-slip lets the piston stop is
-chaotic in the run (on issue 14's truth a 2 ppm change in the load moved the worst of six seeds
-from 0.086 to 0.26 mm; 1 to 5 seeds of 24 ended over 0.1 mm with each of eight gain sets tried),
-so its worst over a few seeds picks luck, not gains. Score <= 1: the floors hold on the model. A
-faulted, diverged or unsettled candidate, or one that breaks a checkable stability condition at
-the loop period (pneuservo.model.discrete_conditions), is out. The lowest score wins; the
-configured gains are kept unless a candidate scores lower.
+Candidates are ranked by the share of their runs that break a floor (a step with overshoot
+> 5 % or a settled error > 0.1 mm, a sine with RMS > 0.5 mm), then by the worst floor ratio: the
+largest of (value / bound), with the overshoot and the sine's RMS at their worst over the seeds
+and the settled error at its RMS over them. Where stick-slip lets the piston stop is chaotic in
+the run (on issue 14's truth a 2 ppm change in the load moved the worst of six seeds from 0.086
+to 0.26 mm), so the settled floor is a chance per run, not a margin: ranked on the ratio alone
+(an upper quartile over 8 seeds, or the RMS over 16) the search traded it for overshoot margin
+and chose gains that ended over 0.1 mm in 8-21 % of 24 runs on the truth, where the configured
+gains did in 0-8 %. A faulted, diverged or unsettled candidate, or one that breaks a checkable
+stability condition at the loop period (pneuservo.model.discrete_conditions), is out. The
+configured gains are kept unless a candidate ranks lower.
 """
 
 from __future__ import annotations
@@ -35,20 +37,21 @@ from pneuservo.commission.prove import FLOORS, model_truth
 from pneuservo.model import unstable
 
 # Noise seeds, not the proof's (prove.SEEDS = 0-3): more for the step, whose settled error is
-# scored by a quantile; the sine's RMS barely moves with the seed.
-SEEDS = {"step": tuple(range(4, 12)), "sine": (4, 5)}
+# scored by its RMS over them; the sine's RMS barely moves with the seed.
+SEEDS = {"step": tuple(range(4, 20)), "sine": (4, 5)}
 FACTORS = (0.7, 1.0, 1.4)  # on each of the configured k1, k2, k3: 27 candidates
 GAINS = ("k1", "k2", "k3")
-# The percentile over the seeds each floor (prove.FLOORS) is scored at: the worst, except the
-# settled error's upper quartile (the module docstring).
-PERCENTILE = {"overshoot": 100, "steady_state_error": 75, "rms_error": 100}
+# How each floor (prove.FLOORS) is taken over the seeds: the worst, except the settled error's
+# RMS (the module docstring).
+OVER_SEEDS = {"overshoot": np.max, "steady_state_error": lambda v: np.sqrt(np.mean(v * v)), "rms_error": np.max}
 
 
 @dataclass(frozen=True)
 class Candidate:
     gains: dict[str, float]  # k1, k2, k3 [1/s]
+    failed: float  # share of the runs that break a floor (1: faulted)
     score: float  # worst floor ratio over the seeds (inf: faulted, diverged or unsettled)
-    figures: dict[str, float]  # per floor metric, its percentile over the seeds (FLOORS), in the floor's unit
+    figures: dict[str, float]  # per floor metric, taken over the seeds (OVER_SEEDS), in the floor's unit
     faults: tuple[str, ...]
 
 
@@ -62,6 +65,10 @@ class Tuned:
     @property
     def improved(self) -> bool:
         return self.best is not self.configured
+
+
+def _rank(c: Candidate) -> tuple[float, float]:
+    return c.failed, c.score
 
 
 def candidates(mdsc, dt: float, factors=FACTORS) -> list[dict[str, float]]:
@@ -88,15 +95,18 @@ def tune(cfg, ident: Identified, seeds=SEEDS, factors=FACTORS) -> Tuned:
     scored = []
     for s, g in zip(scen, grid):
         figures, ratio = {}, 0.0
+        broken = {case: np.zeros(len(seeds[case]), bool) for case in res}
         for case, metric, scale, bound, _ in FLOORS:
             v = np.asarray(res[case][s.key].metrics[metric], float) * scale
-            w = float(np.percentile(v, PERCENTILE[metric])) if np.all(np.isfinite(v)) else math.inf
+            broken[case] |= ~(v <= bound)  # NaN (unsettled, diverged) breaks it too
+            w = float(OVER_SEEDS[metric](v)) if np.all(np.isfinite(v)) else math.inf
             figures[metric] = w
             ratio = max(ratio, w / bound)
         faults = tuple(sorted({f for c in res.values() for fs in c[s.key].faults for f in fs}))
-        scored.append(Candidate(g, math.inf if faults else ratio, figures, faults))
-    best = min(scored, key=lambda c: c.score)  # min keeps the first (configured) on a tie
-    return Tuned(scored[0], best if best.score < scored[0].score else scored[0], len(grid),
+        failed = sum(int(b.sum()) for b in broken.values()) / sum(b.size for b in broken.values())
+        scored.append(Candidate(g, 1.0 if faults else failed, math.inf if faults else ratio, figures, faults))
+    best = min(scored, key=_rank)  # min keeps the first (configured) on a tie
+    return Tuned(scored[0], best if _rank(best) < _rank(scored[0]) else scored[0], len(grid),
                  {k: tuple(v) for k, v in seeds.items()})
 
 
@@ -107,12 +117,14 @@ def _gains(c: Candidate) -> str:
 def describe(tuned: Tuned) -> str:
     """One line: the chosen gains, their score and the configured gains' on the same runs."""
     seeds = "seeds " + ", ".join(f"{s[0]}-{s[-1]} ({case})" for case, s in tuned.seeds.items())
+    b, c = tuned.best, tuned.configured
     if tuned.candidates == 1:
-        return f"{_gains(tuned.best)} (configured, not tuned; worst floor ratio {tuned.best.score:.3g} on the model, {seeds})"
-    what = "tuned" if tuned.improved else "configured, no candidate scored lower"
-    return (f"{_gains(tuned.best)} ({what}: worst floor ratio {tuned.best.score:.3g} on the identified model over "
-            f"{tuned.candidates} candidates x {seeds}; configured {_gains(tuned.configured)}: "
-            f"{tuned.configured.score:.3g})")
+        return (f"{_gains(b)} (configured, not tuned; on the model, {seeds}: {b.failed:.0%} of runs break a floor, "
+                f"worst floor ratio {b.score:.3g})")
+    what = "tuned" if tuned.improved else "configured, no candidate ranked lower"
+    return (f"{_gains(b)} ({what} on the identified model over {tuned.candidates} candidates x {seeds}: "
+            f"{b.failed:.0%} of runs break a floor, worst floor ratio {b.score:.3g}; configured {_gains(c)}: "
+            f"{c.failed:.0%}, {c.score:.3g})")
 
 
 def fragment(tuned: Tuned) -> dict:

@@ -118,22 +118,24 @@ def write_gains(out: Path, doc: dict, tuned) -> None:
     rows = [("configured", tuned.configured)] + ([("tuned", tuned.best)] if tuned.improved else [])
     doc["gains"] = {"candidates": tuned.candidates, "seeds": {k: list(v) for k, v in tuned.seeds.items()},
                     "chosen": tuned.best.gains,
-                    **{name: {"gains": c.gains, "score": _finite(c.score),
+                    **{name: {"gains": c.gains, "failed": c.failed, "score": _finite(c.score),
                               "figures": {k: _finite(v) for k, v in c.figures.items()}, "faults": list(c.faults)}
                        for name, c in rows}}
     (out / "report.json").write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
     lines = ["", "## Gains", "",
              f"MDSC's k1, k2, k3 in `controller.yaml`, picked on the identified model as the truth (estimated states, "
              "noise seeds " + "; ".join(f"{case} {', '.join(map(str, s))}" for case, s in tuned.seeds.items())
-             + f") from {tuned.candidates} candidates: the lowest worst floor ratio, the largest value/bound of the "
-             "overshoot and the sine's RMS at their worst and the settled error at its upper quartile over the "
-             "seeds (stick-slip makes it chaotic in the run); <= 1 holds.", "",
+             + f") from {tuned.candidates} candidates: the fewest runs that break a floor, then the lowest worst floor "
+             "ratio, the largest value/bound of the overshoot and the sine's RMS at their worst and the settled error "
+             "at its RMS over the seeds (stick-slip makes it chaotic in the run).", "",
              "| gains | k1 [1/s] | k2 [1/s] | k3 [1/s] | step overshoot, worst [%] | step steady-state error, "
-             "upper quartile [mm] | sine RMS, worst [mm] | worst floor ratio |", "|---|---|---|---|---|---|---|---|"]
+             "RMS [mm] | sine RMS, worst [mm] | runs breaking a floor | worst floor ratio |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, c in rows:
         w = c.figures
         lines.append(f"| {name} | {c.gains['k1']:.4g} | {c.gains['k2']:.4g} | {c.gains['k3']:.4g} | "
-                     f"{w['overshoot']:.3g} | {w['steady_state_error']:.3g} | {w['rms_error']:.3g} | {c.score:.3g} |")
+                     f"{w['overshoot']:.3g} | {w['steady_state_error']:.3g} | {w['rms_error']:.3g} | {c.failed:.0%} | "
+                     f"{c.score:.3g} |")
     with open(out / "report.md", "a") as f:
         f.write("\n".join(lines) + "\n")
 
