@@ -17,7 +17,7 @@ the run (on issue 14's truth a 2 ppm change in the load moved the worst of six s
 to 0.26 mm), so the settled floor is a chance per run, not a margin: ranked on the ratio alone
 (an upper quartile over 8 seeds, or the RMS over 16) the search traded it for overshoot margin
 and chose gains that ended over 0.1 mm in 8-21 % of 24 runs on the truth, where the configured
-gains did in 0-8 %. A faulted, diverged or unsettled candidate, or one that breaks a checkable
+gains of the time (k1 = k2 = 100 /s) did in 0-8 %. A faulted, diverged or unsettled candidate, or one that breaks a checkable
 stability condition at the loop period (pneuservo.model.discrete_conditions), is out. The
 configured gains are kept unless a candidate ranks lower.
 """
