@@ -70,18 +70,20 @@ class ValveConfig:
     pneuservo/actuation.py): hysteresis of u around 0, minimum dwell between switchings (never
     below the spool's switching time), and the band of |S1| in which it holds its side at rest.
 
-    Defaults (measured on the nonlinear plant, MDSC, docs/control.md section 1): h = 10 kPa,
-    above the several kPa that 10 um of position noise makes of u at k = 100 /s, tau = 2 ms;
-    a dwell of the 5 ms spool time (10 ms and more destabilise the loop: the law cannot reverse
-    the force for that long); holding off (band 0): with a 50 um band the worst seed's 50 mm step
-    settled at 0.17 mm instead of 0.054 mm, and it did not stop the switching at rest either.
+    Defaults (measured on the nonlinear plant, MDSC, estimated states, seeds 0-7,
+    docs/control.md section 1): h = 25 kPa, above what the pressure and position noise make
+    of u, so that a sine's reversal switches the valve once or twice (2-4 a second on the
+    1 Hz sine; 20 kPa gave 4-12); a dwell of the 5 ms spool time (10 ms and more destabilise
+    the loop: the law cannot reverse the force for that long); holding inside 0.1 mm at rest
+    (no switching after a 50 mm step with 10 um noise; the error stays where the loop put it,
+    0.045 mm median, 0.081 mm worst).
     """
 
     safe: Literal["A", "B"] = "B"
-    hysteresis: float = spec(10000.0, ge=0, unit="Pa", doc="full width of the band of u around 0")
+    hysteresis: float = spec(25000.0, ge=0, unit="Pa", doc="full width of the band of u around 0")
     dwell: float = spec(0.005, ge=0, unit="s", doc="minimum time between two switchings")
     spool_time: float = spec(0.005, ge=0, unit="s", doc="the spool's switching time (data sheet)")
-    hold_band: float = spec(0.0, ge=0, unit="m", doc="|S1| inside which the valve holds its side at rest; 0 = never")
+    hold_band: float = spec(1e-4, ge=0, unit="m", doc="|S1| inside which the valve holds its side at rest; 0 = never")
 
     def check(self) -> None:
         if self.dwell < self.spool_time:

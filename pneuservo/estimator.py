@@ -351,14 +351,27 @@ class PressureEstimator(SteadyKalman):
     the mean of the pressure force at both ends (the pressures are continuous); x3 uses the
     pressures read now. Non-finite pressures (none measured, a dropout) hold the last force.
     The pressures come in calibrated (pneuservo.axis.Calibration, where the readings enter).
+
+    Stiction: below the axis model's Stribeck velocity v_st the piston is taken as held by
+    static friction, which takes up to the breakaway force F_s. The drive g = a + b - K_v x2 / m
+    then accelerates it only by what exceeds F_s (the nonlinear plant's stick test):
+
+        x2' = x3 = sign(g) max(|g| - F_s / m, 0)        (|x2| < v_st)
+
+    Without it, a valve switching at rest moves the chamber pressures, x3 follows them though
+    the piston does not move, the acceleration surface reverses u and the valve switches back:
+    a relay cycle at about 90 Hz (182 switchings a second at rest with no noise at all, where
+    the true states give none; docs/control.md section 1). F_s = 0 leaves the pressure force
+    whole (no friction modelled below v_s).
     """
 
     kind = "pressure"
 
     def __init__(self, cylinder: Cylinder, K_v: float, coulomb: float, dt: float,
                  params: PressureParams | None = None, sensor: SensorNoise | None = None,
-                 p_atm: float = P_ATM) -> None:
-        """cylinder, K_v [N s/m], coulomb [N], p_atm [Pa] and sensor: the axis model's."""
+                 p_atm: float = P_ATM, breakaway: float = 0.0, stribeck_velocity: float = 0.01) -> None:
+        """cylinder, K_v [N s/m], coulomb and breakaway [N], p_atm [Pa], stribeck_velocity [m/s]
+        and sensor: the axis model's."""
         p = params or PressureParams()
         sensor = sensor or SensorNoise()
         self.dt, self.params = dt, p
@@ -367,6 +380,7 @@ class PressureEstimator(SteadyKalman):
         self.atm = p_atm * (cylinder.S1 - cylinder.S2) / m
         self.kv = K_v / m
         self.fc = coulomb / m
+        self.fs, self.v_st = breakaway / m, stribeck_velocity
         self.vs = p.friction_velocity
         self.R = position_noise(sensor, p.measurement_noise)
         sa = p.accel_noise
@@ -399,7 +413,11 @@ class PressureEstimator(SteadyKalman):
         if self._fresh:  # the first reading after reset: at rest (x2 = 0), so b balances it
             a_prev, self.b, self._fresh = a, -a, False
         x1, x2, b = self.x1, self.x2, self.b
-        w = 0.5 * (a_prev + a) - self.fc * math.tanh(x2 / self.vs)
+        kv, vs, v_st = self.kv, self.vs, self.v_st
+        if -v_st < x2 < v_st:  # held by static friction: w such that x2' = stick(g)
+            w = self._stick(0.5 * (a_prev + a) + b - kv * x2) + kv * x2 - b
+        else:
+            w = 0.5 * (a_prev + a) - self.fc * math.tanh(x2 / vs)
         for _ in range(self._periods(dt)):
             x1, x2, b = (f00 * x1 + f01 * x2 + f02 * b + g0 * w,
                          f10 * x1 + f11 * x2 + f12 * b + g1 * w,
@@ -410,8 +428,16 @@ class PressureEstimator(SteadyKalman):
             x1, x2, b = x1 + k0 * e, x2 + k1 * e, b + k2 * e
             self.innovation = e
         self.x1, self.x2, self.b, self.a = x1, x2, b, a
-        self.x3 = a - self.kv * x2 - self.fc * math.tanh(x2 / self.vs) + b
+        if -v_st < x2 < v_st:
+            self.x3 = self._stick(a + b - kv * x2)
+        else:
+            self.x3 = a - kv * x2 - self.fc * math.tanh(x2 / vs) + b
         return x1, x2, self.x3
+
+    def _stick(self, g: float) -> float:
+        """The acceleration of a piston at rest under the drive g [m/s^2]: what exceeds F_s / m."""
+        fs = self.fs
+        return g - fs if g > fs else g + fs if g < -fs else 0.0
 
     def signals(self) -> dict[str, float]:
         return {"x1": self.x1, "x2": self.x2, "x3": self.x3, "b": self.b, "a_p": self.a,
@@ -421,7 +447,7 @@ class PressureEstimator(SteadyKalman):
     def from_config(cls, cfg: "Config") -> "PressureEstimator":
         axis = cfg.axis
         return cls(axis.cylinder, axis.K_v, axis.coulomb, cfg.loop.period, cfg.estimator.pressure,
-                   axis.sensor, axis.p_atm)
+                   axis.sensor, axis.p_atm, axis.breakaway, axis.stribeck_velocity)
 
 
 def estimator_kind(cfg: "Config") -> str:

@@ -367,3 +367,33 @@ def test_make_estimator_picks_the_kind():
         assert all(math.isfinite(v) for v in est.update(DT, 1e-5, 1e4))
     # the measurement variance comes from the sensor the axis model believes
     assert make_estimator(linear).R == pytest.approx(10e-6**2 / 12 + 5e-6**2)
+
+
+def _held_piston(breakaway: float, swing: float) -> list[tuple[float, float]]:
+    """A piston held still (its reading constant) while the chamber-1 pressure swings by
+    ``swing`` [Pa] at 90 Hz, as the valve's switching makes it: (x2, x3) per sample."""
+    est = PressureEstimator(CYL, K_V, 8.0, DT, PressureParams(), SENSOR, breakaway=breakaway)
+    est.reset(0.1)
+    out = []
+    for k in range(600):
+        p1 = P_ATM + 2e4 + swing * math.sin(2 * math.pi * 90 * k * DT)
+        out.append(est.update(DT, 0.1, 0.0, p1, P_ATM)[1:])
+    return out[300:]
+
+
+def test_a_piston_held_by_static_friction_does_not_accelerate_in_the_estimate():
+    # 5 kPa on S1 = 4 N of swing, inside the 12 N breakaway: x3 stays 0 and x2 at rest
+    held = np.array(_held_piston(12.0, 5e3))
+    assert np.abs(held[:, 1]).max() == 0.0 and np.abs(held[:, 0]).max() < 1e-3
+    # without static friction in the model the same swing is 4 m/s^2 of fictitious acceleration
+    free = np.array(_held_piston(0.0, 5e3))
+    assert np.abs(free[:, 1]).max() > 2.0
+
+
+def test_beyond_the_breakaway_force_the_estimate_accelerates_by_the_excess():
+    est = PressureEstimator(CYL, K_V, 8.0, DT, PressureParams(), SENSOR, breakaway=12.0)
+    est.reset(0.1)
+    est.update(DT, 0.1, 0.0, P_ATM, P_ATM)  # b balances the force at rest (none)
+    dp = 30.0 / CYL.S1  # 30 N of pressure force, 18 N past the breakaway force
+    x1, x2, x3 = est.update(DT, 0.1, 0.0, P_ATM + dp, P_ATM)
+    assert x3 == pytest.approx((30.0 - 12.0) / CYL.mass, rel=0.02)

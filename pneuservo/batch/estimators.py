@@ -86,7 +86,7 @@ class PressureBatch:
     kind = "pressure"
 
     def __init__(self, ests: Sequence[PressureEstimator]) -> None:
-        for name in ("S1m", "S2m", "atm", "kv", "fc", "vs"):
+        for name in ("S1m", "S2m", "atm", "kv", "fc", "fs", "v_st", "vs"):
             setattr(self, name, np.array([getattr(e, name) for e in ests]))
         self.f, self.g, self.k = _rows(ests, "_f"), _rows(ests, "_g"), _rows(ests, "_k")
         self.gate = _GateBatch(ests)
@@ -109,7 +109,10 @@ class PressureBatch:
         if self._fresh:  # at rest on the first reading: b balances the pressure force
             a_prev, self.b, self._fresh = a, -a, False
         x1, x2, b = self.x1, self.x2, self.b
-        w = 0.5 * (a_prev + a) - self.fc * np.tanh(x2 / self.vs)
+        kv, vs = self.kv, self.vs
+        held = np.abs(x2) < self.v_st  # PressureEstimator's stiction
+        w = np.where(held, self._stick(0.5 * (a_prev + a) + b - kv * x2) + kv * x2 - b,
+                     0.5 * (a_prev + a) - self.fc * np.tanh(x2 / vs))
         x1, x2, b = (f00 * x1 + f01 * x2 + f02 * b + g0 * w,
                      f10 * x1 + f11 * x2 + f12 * b + g1 * w,
                      f20 * x1 + f21 * x2 + f22 * b + g2 * w)
@@ -118,8 +121,13 @@ class PressureBatch:
         k0, k1, k2 = self.k
         x1, x2, b = x1 + k0 * e, x2 + k1 * e, b + k2 * e
         self.x1, self.x2, self.b, self.a = x1, x2, b, a
-        self.x3 = a - self.kv * x2 - self.fc * np.tanh(x2 / self.vs) + b
+        self.x3 = np.where(np.abs(x2) < self.v_st, self._stick(a + b - kv * x2),
+                           a - kv * x2 - self.fc * np.tanh(x2 / vs) + b)
         return x1, x2, self.x3
+
+    def _stick(self, g: Array) -> Array:
+        fs = self.fs
+        return np.where(g > fs, g - fs, np.where(g < -fs, g + fs, 0.0))
 
 
 def make_batch_estimator(kind: str, ests: Sequence[object]) -> KalmanBatch | PressureBatch:

@@ -236,15 +236,18 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
     est = None
     if s0.feedback == "estimated":
         ekind = estimator_kind(cfgs[0])
-        # The axis model's Coulomb force is an input of the pressure filter, not part of its
-        # design: columns that differ only in it share one design (a Riccati solve costs ms).
-        ests = _cached(lambda c: (dataclasses.replace(c.axis, coulomb=0.0, breakaway=0.0), c.loop, c.estimator),
+        # The axis model's friction is an input of the pressure filter, not part of its design:
+        # columns that differ only in it share one design (a Riccati solve costs ms).
+        no_friction = {"coulomb": 0.0, "breakaway": 0.0, "stribeck_velocity": 1.0}
+        ests = _cached(lambda c: (dataclasses.replace(c.axis, **no_friction), c.loop, c.estimator),
                        make_estimator, cfgs)
         est = make_batch_estimator(ekind, ests)
         if hasattr(ctrl, "adapt_beta"):  # as sim.run
             ctrl.adapt_beta = not ests[0].model_x3
-        if ekind == "pressure":  # PressureEstimator.__init__'s fc, per column
+        if ekind == "pressure":  # PressureEstimator.__init__'s fc, fs and v_st, per column
             est.fc = np.array([c.axis.coulomb / c.axis.cylinder.mass for c in cfgs])
+            est.fs = np.array([c.axis.breakaway / c.axis.cylinder.mass for c in cfgs])
+            est.v_st = np.array([c.axis.stribeck_velocity for c in cfgs])
     # The HAL's conversion of the readings (rig.position, rig.pressure), per column.
     x_scale, x_off = stack([c.rig.position for c in cfgs], "scale"), stack([c.rig.position for c in cfgs], "offset")
     p_scale, p_off = stack([c.rig.pressure for c in cfgs], "scale"), stack([c.rig.pressure for c in cfgs], "offset")
