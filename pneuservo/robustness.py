@@ -147,7 +147,8 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
     m = res.metrics(case.eval_from, hysteresis=hyst).as_dict()
     t = res.t
     rest = t >= REST_FROM
-    m["switchings_per_s"] = m["valve_switchings"] / (t[-1] - t[0])
+    # switchings_per_s stays metrics.compute's: inside the evaluation window (the sine's 2nd
+    # second), as `pneuservo paper` counts it, past the start-up transient
     m["rest_switchings_per_s"] = valve_switchings(np.nan_to_num(res.data["u"][rest]), hyst) / (t[-1] - REST_FROM)
     out: dict[str, Result] = {}
     x0 = 0.5 * cfg.simulator.nonlinear.cylinder.stroke  # the nonlinear plant starts at mid stroke
@@ -248,7 +249,7 @@ def claims(results: dict[tuple[str, str, str], Result]) -> list[Claim]:
             out += [
                 Claim(key, f"{who}, at rest after the step: valve switchings per second",
                       _vals(sm["rest_switchings_per_s"]), 1.0, "1/s"),
-                Claim(key, f"{who}, 1 Hz 50 mm sine: valve switchings per second",
+                Claim(key, f"{who}, 1 Hz 50 mm sine: valve switchings per second (2nd second)",
                       _vals(nm["switchings_per_s"]), 10.0, "1/s"),
             ]
         ps, pn = results.get((key, step, "pid")), results.get((key, sine, "pid"))

@@ -157,17 +157,18 @@ def test_frequency_method_recovers_the_linear_plant():
     assert np.all(np.abs(err) < 0.05), err  # ~1 %: exp(-s dt/2) stands in for the ZOH
 
 
-def test_nonlinear_plant_recovers_its_mid_stroke_linearisation_within_25_percent():
+def test_nonlinear_plant_recovers_its_mid_stroke_linearisation_within_15_percent():
     """At the largest excursion the stroke allows (the fast-stroke regime the v0 = 2 m/s
-    linearisation describes), the frequency-domain fit with an actuator lag lands within 25 %.
-    It was 15 % before the valve rule's 10 kPa hysteresis and 5 ms dwell (docs/commissioning.md:
-    K1/A +16 %, B/A +23 %, C/A +8 % with them)."""
+    linearisation describes), the frequency-domain fit with an actuator lag lands within 15 %
+    (measured K1/A +2 %, B/A +10 %, C/A -4 %). The excitation runs without the valve rule's
+    hysteresis and hold (pneuservo.commission.excitation.LINEAR_VALVE): with the 25 kPa band
+    the same fit was 34-46 % off."""
     cfg = config.load()
     run = record(cfg, Excitation(amplitude=0.12, duration=10.0), plant="nonlinear", noise=5e-6)
     fit = fr.identify_frequency(idm.from_columns(run.data, "sim"), cfg.axis.linear())
     target = ratios(linearise(cfg.simulator.nonlinear).coefficients)
     err = ratios(fit.coefficients) / target - 1.0
-    assert np.all(np.abs(err) < 0.25), err
+    assert np.all(np.abs(err) < 0.15), err
     assert 0.0 < fit.tau_r < 0.05
     # The time-domain fit on the same record does not get there (module docstring, docs/commissioning.md).
     td = idm.identify(idm.from_columns(run.data, "sim"), cfg.axis.linear())

@@ -65,7 +65,7 @@ def test_small_run_writes_report_json_and_plots(tmp_path, capsys):
     assert isinstance(entry["pass"], bool) and entry["pass"] == all(c["pass"] for c in entry["claims"])
     texts = [c["text"] for c in entry["claims"]]
     assert "MDSC, estimated, 50 mm step: overshoot [%]" in texts
-    assert "MDSC, estimated, 1 Hz 50 mm sine: valve switchings per second" in texts
+    assert "MDSC, estimated, 1 Hz 50 mm sine: valve switchings per second (2nd second)" in texts
     for c in entry["claims"]:
         assert set(c) == {"text", "unit", "bound", "relation", "judged_on", "median", "worst", "pass", "per_seed"}
         assert len(c["per_seed"]) == 1 and c["relation"] in ("<=", ">=") and c["judged_on"] in ("worst", "median")

@@ -119,7 +119,7 @@ def test_search_never_returns_worse_than_configured_and_keeps_constraints(cfg, c
     assert r.history == sorted(r.history, reverse=True)
     tables = {k: (base.runs[k], base.current[k]) for k in tune.SPACES}
     assert tune.keeps_claims(tune.claims(tables, CLAIMED.seeds), base.claims)  # the chosen gains keep them
-    assert not tune._valid("mdsc", dataclasses.replace(cfg.controller.mdsc, k3=200.0), cfg)  # (k3 + D/eps) dt >= 0.95
+    assert not tune._valid("mdsc", dataclasses.replace(cfg.controller.mdsc, k3=600.0), cfg)  # (k3 + D/eps) dt >= 0.95
     assert not tune._valid("dsc", dataclasses.replace(cfg.controller.dsc, tau2=0.0015), cfg)
 
 

@@ -122,7 +122,14 @@ class Excitation:
     def scenario(self, plant: str, noise: float | None = None, seed: int = 0) -> sim.Scenario:
         return sim.Scenario(controller=self.controller, plant=plant, feedback="estimated",  # type: ignore[arg-type]
                             trajectory=self.spec(), disturbance=self.disturbance, noise=noise,
-                            duration=self.duration, seed=seed)
+                            duration=self.duration, seed=seed, overrides=LINEAR_VALVE)
+
+
+# The valve rule's hysteresis and hold are our control design, not the plant's: the excitation
+# runs without them (the dwell stays: the spool's time is the valve's), so that the fit sees
+# the cylinder. With the 25 kPa band the frequency fit at 0.12 m was 34-46 % off, without it
+# K1/A +2 %, B/A +10 %, C/A -4 % (tests/test_identify.py).
+LINEAR_VALVE = (("rig.valve.hysteresis", 0.0), ("rig.valve.hold_band", 0.0))
 
 
 def record(cfg: Config, excitation: Excitation, plant: str | None = None, noise: float | None = None,
@@ -163,6 +170,8 @@ def rig_run(cfg: Config, excitation: Excitation, record_path: str, profile_path:
     excitation.check_stroke(stroke_of(cfg))
     write_profile(excitation, profile_path, cfg.loop.period)
     cfg = sim.replace_path(cfg, "controller.kind", excitation.controller)
+    for path, value in LINEAR_VALVE:
+        cfg = sim.replace_path(cfg, path, value)
     # identify's --record names a file; the daemon records inside telemetry.directory (its rule)
     record = Path(record_path).absolute()
     cfg = sim.replace_path(cfg, "telemetry.directory", str(record.parent))
