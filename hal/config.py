@@ -70,20 +70,35 @@ class ValveConfig:
     pneuservo/actuation.py): hysteresis of u around 0, minimum dwell between switchings (never
     below the spool's switching time), and the band of |S1| in which it holds its side at rest.
 
-    Defaults (measured on the nonlinear plant, MDSC, estimated states, seeds 0-7,
-    docs/control.md section 1): h = 25 kPa, above what the pressure and position noise make
-    of u, so that a sine's reversal switches the valve once or twice (2-4 a second on the
-    1 Hz sine; 20 kPa gave 4-12); a dwell of the 5 ms spool time (10 ms and more destabilise
-    the loop: the law cannot reverse the force for that long); holding inside 0.1 mm at rest
-    (no switching after a 50 mm step with 10 um noise; the error stays where the loop put it,
-    0.045 mm median, 0.081 mm worst).
+    The hysteresis is set by the noise that reaches u, so by the estimator (measured on the
+    nonlinear plant, MDSC, seeds 0-7, docs/control.md section 1): with the pressure-aided
+    estimate 30 kPa, so that a sine's reversal switches the valve once or twice (2-6 a second on
+    the 1 Hz sine; 10 kPa gave 56); with the position-only estimate (x3 from the model: the
+    Kalman filter, the pressure fallback) 10 kPa, since its loop needs the force reversals
+    (30 kPa: sine 0.78 mm RMS instead of 0.56 mm). A dwell of the 5 ms
+    spool time (10 ms and more destabilise the loop: the law cannot reverse the force for that
+    long); holding inside 0.1 mm at rest (no switching after a 50 mm step with 10 um noise; the
+    error stays where the loop left it).
     """
 
     safe: Literal["A", "B"] = "B"
-    hysteresis: float = spec(25000.0, ge=0, unit="Pa", doc="full width of the band of u around 0")
+    hysteresis: float = spec(30000.0, ge=0, unit="Pa",
+                             doc="full width of the band of u around 0, with the pressure-aided estimate")
+    hysteresis_position_only: float = spec(10000.0, ge=0, unit="Pa",
+                                           doc="the same while x3 is the model's (position-only estimate)")
     dwell: float = spec(0.005, ge=0, unit="s", doc="minimum time between two switchings")
     spool_time: float = spec(0.005, ge=0, unit="s", doc="the spool's switching time (data sheet)")
     hold_band: float = spec(1e-4, ge=0, unit="m", doc="|S1| inside which the valve holds its side at rest; 0 = never")
+
+    def band(self, model_x3: bool) -> float:
+        """The rule's hysteresis [Pa] for an estimate whose x3 is the model's (or measured)."""
+        return self.hysteresis_position_only if model_x3 else self.hysteresis
+
+    @property
+    def follow_band(self) -> float:
+        """The hysteresis the HAL's valve and the plant follow an applied command with, and
+        metrics replay it with: the smaller band, which every applied command clears."""
+        return min(self.hysteresis, self.hysteresis_position_only)
 
     def check(self) -> None:
         if self.dwell < self.spool_time:

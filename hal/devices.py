@@ -91,7 +91,7 @@ class Valve:
     def __init__(self, cfg: ValveConfig) -> None:
         self.cfg = cfg
         self.safe = ValvePosition[cfg.safe]
-        self.selector = ValveSelector(cfg.hysteresis, initial=self.safe)
+        self.selector = ValveSelector(cfg.follow_band, initial=self.safe)
 
     def select(self, u: float) -> ValvePosition:
         """The position for the signed command u [Pa gauge] (control.md section 1)."""

@@ -61,6 +61,10 @@ class ValveSelector:
             self.switchings += 1
         return self.valve
 
+    def set_hysteresis(self, hysteresis: float) -> None:
+        """A new band (the estimate changed: rig.valve.band); position and dwell are kept."""
+        self.half_band = 0.5 * hysteresis
+
     def apply(self, u: float, dt: float = 0.0, hold: bool = False) -> float:
         """select(), then the signed command the rig applies: +p on A, -p on B, p = set_pressure."""
         valve = self.select(u, dt, hold)

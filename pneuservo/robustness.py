@@ -143,7 +143,7 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
                              trajectory=case.trajectory, duration=case.duration, seed=seed,
                              overrides=(("estimator.kind", estimator),)))
     res = batch.run(cfg, scen, params, record=RECORD)
-    hyst = np.array([c.rig.valve.hysteresis for c in res.configs])
+    hyst = np.array([c.rig.valve.follow_band for c in res.configs])
     m = res.metrics(case.eval_from, hysteresis=hyst).as_dict()
     t = res.t
     rest = t >= REST_FROM

@@ -101,11 +101,12 @@ def run(cfg: Config, scenario: Scenario) -> Run:
     ctrl = make_controller(cfg, scenario.controller, dt)
     ctrl.origin = x0
     vc = cfg.rig.valve
-    valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell) if scenario.plant == "nonlinear" else None
-    holding = Holding(vc.hold_band, cfg.drive.dwell)
     est = make_estimator(cfg) if scenario.feedback == "estimated" else None
-    if est is not None and hasattr(ctrl, "adapt_beta"):
-        ctrl.adapt_beta = not est.model_x3
+    model_x3 = est is not None and est.model_x3
+    if hasattr(ctrl, "adapt_beta"):
+        ctrl.adapt_beta = not model_x3
+    valve = ValveSelector(vc.band(model_x3), Valve.A, vc.dwell) if scenario.plant == "nonlinear" else None
+    holding = Holding(vc.hold_band, cfg.drive.dwell)
     pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)  # the HAL's conversion
     ref_traj = trajectory.parse(scenario.trajectory)
     dist = trajectory.parse(scenario.disturbance) if scenario.disturbance else None

@@ -161,7 +161,7 @@ def test_nonlinear_plant_recovers_its_mid_stroke_linearisation_within_15_percent
     """At the largest excursion the stroke allows (the fast-stroke regime the v0 = 2 m/s
     linearisation describes), the frequency-domain fit with an actuator lag lands within 15 %
     (measured K1/A +2 %, B/A +10 %, C/A -4 %). The excitation runs without the valve rule's
-    hysteresis and hold (pneuservo.commission.excitation.LINEAR_VALVE): with the 25 kPa band
+    hysteresis and hold (pneuservo.commission.excitation.LINEAR_VALVE): with a 25 kPa band
     the same fit was 34-46 % off."""
     cfg = config.load()
     run = record(cfg, Excitation(amplitude=0.12, duration=10.0), plant="nonlinear", noise=5e-6)

@@ -19,7 +19,9 @@ FIG = {f.key: f for f in paper.FIGURES}
 LINEAR_ONLY = tune.Settings(draws=2, nonlinear=False, generations=2, population=3,
                             figures=(FIG["fig3"], FIG["fig5"]), duration=0.5)
 # Every figure a claim reads, shortened: the claims are computed, the nonlinear plant runs on seed 0.
-CLAIMED = tune.Settings(draws=1, seeds=(0,), generations=1, population=2, duration=0.6,
+# 0.9 s: the 50 mm step at 0.1 s stays inside 0.1 mm after at most 0.5 s (seed 0 is the slowest,
+# stick-slip without the valve's chatter; docs/control.md section 1), and the claims read its end.
+CLAIMED = tune.Settings(draws=1, seeds=(0,), generations=1, population=2, duration=0.9,
                         figures=tuple(FIG[k] for k in ("fig3", "fig5", "model", "fig10")))
 
 
@@ -119,7 +121,7 @@ def test_search_never_returns_worse_than_configured_and_keeps_constraints(cfg, c
     assert r.history == sorted(r.history, reverse=True)
     tables = {k: (base.runs[k], base.current[k]) for k in tune.SPACES}
     assert tune.keeps_claims(tune.claims(tables, CLAIMED.seeds), base.claims)  # the chosen gains keep them
-    assert not tune._valid("mdsc", dataclasses.replace(cfg.controller.mdsc, k3=600.0), cfg)  # (k3 + D/eps) dt >= 0.95
+    assert not tune._valid("mdsc", dataclasses.replace(cfg.controller.mdsc, k3=200.0), cfg)  # (k3 + D/eps) dt >= 0.95
     assert not tune._valid("dsc", dataclasses.replace(cfg.controller.dsc, tau2=0.0015), cfg)
 
 

@@ -206,7 +206,7 @@ class NonlinearBatch:
     chamber pressures, Coulomb + Stribeck friction with stiction, end stops.
 
     Every column shares dt and the number of substeps (they set the loop); everything else
-    may differ. The valve selector's hysteresis is the HAL's (rig.valve.hysteresis).
+    may differ. The valve selector's hysteresis is the HAL's (rig.valve.follow_band).
     """
 
     def __init__(self, params: Sequence[NonlinearParams], dt: float, hysteresis: Sequence[float],

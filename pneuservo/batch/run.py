@@ -60,9 +60,9 @@ class BatchRun:
     def metrics(self, eval_from: float | None = None, position: str = "x_true",
                 hysteresis: float | np.ndarray | None = None) -> BatchMetrics:
         """pneuservo.metrics.compute of every column on ``position`` (as the simulate CLI does);
-        the valve hysteresis defaults to each column's rig.valve.hysteresis."""
+        the valve hysteresis defaults to each column's rig.valve.follow_band."""
         if hysteresis is None:
-            hysteresis = np.array([c.rig.valve.hysteresis for c in self.configs])
+            hysteresis = np.array([c.rig.valve.follow_band for c in self.configs])
         return compute(self.t, self.data["x_ref"], self.data[position], self.data["u"], eval_from, hysteresis)
 
     def column(self, i: int) -> Run:
@@ -194,7 +194,7 @@ def _plant(scen: list[Scenario], cfgs: list[Config], n_samples: int) -> LinearBa
             raise ValueError(f"simulator.linear.substeps must be the same in every column, got {sorted(subs)}")
         coeffs = [c.axis.linear().scaled(**dataclasses.asdict(c.simulator.linear.mismatch)) for c in cfgs]
         return LinearBatch(coeffs, dt, subs.pop(), SensorBatch(sensors, seeds, n_samples, pressure=False))
-    return NonlinearBatch([c.simulator.nonlinear for c in cfgs], dt, [c.rig.valve.hysteresis for c in cfgs],
+    return NonlinearBatch([c.simulator.nonlinear for c in cfgs], dt, [c.rig.valve.follow_band for c in cfgs],
                           SensorBatch(sensors, seeds, n_samples, pressure=True, skip=1))
 
 
@@ -228,11 +228,6 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
                                  [c.controller.limits for c in cfgs], dt)
     if hasattr(ctrl, "origin"):
         ctrl.origin = np.asarray(x0, float) * np.ones(N)
-    valve = None
-    if s0.plant == "nonlinear":  # sim.run's valve rule, per column
-        vcs = [c.rig.valve for c in cfgs]
-        valve = ValveSelectorBatch([v.hysteresis for v in vcs], [v.dwell for v in vcs], [v.hold_band for v in vcs],
-                                   [c.drive.dwell for c in cfgs], N)
     est = None
     if s0.feedback == "estimated":
         ekind = estimator_kind(cfgs[0])
@@ -248,6 +243,12 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
             est.fc = np.array([c.axis.coulomb / c.axis.cylinder.mass for c in cfgs])
             est.fs = np.array([c.axis.breakaway / c.axis.cylinder.mass for c in cfgs])
             est.v_st = np.array([c.axis.stribeck_velocity for c in cfgs])
+    valve = None
+    if s0.plant == "nonlinear":  # sim.run's valve rule, per column
+        model_x3 = est is not None and ests[0].model_x3
+        vcs = [c.rig.valve for c in cfgs]
+        valve = ValveSelectorBatch([v.band(model_x3) for v in vcs], [v.dwell for v in vcs],
+                                   [v.hold_band for v in vcs], [c.drive.dwell for c in cfgs], N)
     # The HAL's conversion of the readings (rig.position, rig.pressure), per column.
     x_scale, x_off = stack([c.rig.position for c in cfgs], "scale"), stack([c.rig.position for c in cfgs], "offset")
     p_scale, p_off = stack([c.rig.pressure for c in cfgs], "scale"), stack([c.rig.pressure for c in cfgs], "offset")

@@ -35,7 +35,7 @@ def _run(args: tuple) -> dict:
     cfg, job = args
     result = sim.run(cfg, job.scenario)
     d = result.data
-    m = metrics.compute(d["t"], d["x_ref"], d["x_true"], d["u"], job.case.eval_from, cfg.rig.valve.hysteresis)
+    m = metrics.compute(d["t"], d["x_ref"], d["x_true"], d["u"], job.case.eval_from, cfg.rig.valve.follow_band)
     return {"metrics": m.as_dict(), "t": d["t"][::DECIMATE], "x_ref": d["x_ref"][::DECIMATE],
             "x": d["x_true"][::DECIMATE], "u": d["u"][::DECIMATE]}
 

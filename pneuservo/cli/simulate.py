@@ -103,7 +103,7 @@ def main(args: argparse.Namespace) -> int:
     scenario = scenario_from_args(args, cfg)
     result = sim.run(cfg, scenario)
     d = result.data
-    m = metrics.compute(d["t"], d["x_ref"], d["x_true"], d["u"], args.eval_from, cfg.rig.valve.hysteresis)
+    m = metrics.compute(d["t"], d["x_ref"], d["x_true"], d["u"], args.eval_from, cfg.rig.valve.follow_band)
     if args.out:
         write_csv(args.out, result)
     if args.plot:

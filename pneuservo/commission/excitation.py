@@ -127,9 +127,9 @@ class Excitation:
 
 # The valve rule's hysteresis and hold are our control design, not the plant's: the excitation
 # runs without them (the dwell stays: the spool's time is the valve's), so that the fit sees
-# the cylinder. With the 25 kPa band the frequency fit at 0.12 m was 34-46 % off, without it
+# the cylinder. With a 25 kPa band the frequency fit at 0.12 m was 34-46 % off, without it
 # K1/A +2 %, B/A +10 %, C/A -4 % (tests/test_identify.py).
-LINEAR_VALVE = (("rig.valve.hysteresis", 0.0), ("rig.valve.hold_band", 0.0))
+LINEAR_VALVE = (("rig.valve.hysteresis", 0.0), ("rig.valve.hysteresis_position_only", 0.0), ("rig.valve.hold_band", 0.0))
 
 
 def record(cfg: Config, excitation: Excitation, plant: str | None = None, noise: float | None = None,

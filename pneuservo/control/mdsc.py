@@ -62,10 +62,7 @@ class MDSCGains(DSCGains):
     adapt by default: on a sine they trade against beta^ and
     made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
     D^ sat(S3/eps) adds up to D_max/eps to k3 near S3 = 0: keep (k3 + D_max/eps) dt below
-    1 (here 0.525 at 1 kHz), or the S3 loop overshoots within one period. eps = 4 m/s^2
-    (was 2): the 500 Pa pressure noise is about 0.5 m/s^2 of x3 noise, and at eps = 2 the
-    robust term passed it on at up to 750 /s, enough to carry u across the valve's band on
-    every reversal of a sine (30-56 switchings a second; docs/control.md section 1).
+    1 (here 0.9 at 1 kHz), or the S3 loop overshoots within one period.
 
     k3 = 150 /s (DSC keeps 100): retuned with the honest filter discretisation (control.md
     section 3), which removed the accidental lead the gains above were tuned against. With
@@ -105,7 +102,7 @@ class MDSCGains(DSCGains):
     gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
     eta_D: float = spec(2.5e-4, ge=0, le=1.0, doc="leakage of D^ toward 0")
     D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
-    eps: float = spec(4.0, gt=0, le=1e3, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
+    eps: float = spec(2.0, gt=0, le=1e3, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
 
     def check(self) -> None:
         lo, hi = self.beta_range

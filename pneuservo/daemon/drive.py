@@ -117,7 +117,6 @@ class Drive:
         if isinstance(self.estimator, PressureEstimator):  # position-only beside it (pneuservo.fallback)
             self.estimator = PressureFallback(self.estimator, KalmanEstimator.from_config(cfg))
         self.controllers = {k: make_controller(cfg, k, dt) for k in REGISTRY}
-        self._adapt_beta_as_estimated()
         self.kind = cfg.controller.kind
         self.controller = self.controllers[self.kind]
         self.supervisor = Supervisor(cfg.safety, dt, cfg.controller.limits)
@@ -141,6 +140,7 @@ class Drive:
         self._hb_t = math.nan
         vc = cfg.rig.valve
         self.valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell)  # control.md section 1
+        self._follow_estimator()
         self.holding = Holding(vc.hold_band, cfg.drive.dwell)
         self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the status's rate
 
@@ -185,10 +185,10 @@ class Drive:
             # What MDSC learnt on the failing readings (up to stuck_time of them) is not trusted,
             # and beta^ cannot learn from position-only estimates (MDSC.adapt_beta).
             self._reset_estimates()
-            self._adapt_beta_as_estimated()
+            self._follow_estimator()
         elif not fallen and FaultCode.PRESSURE_FALLBACK in self.supervisor.active:
             self.supervisor.active.discard(FaultCode.PRESSURE_FALLBACK)
-            self._adapt_beta_as_estimated()
+            self._follow_estimator()
         active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
         u_raw = 0.0
         if active:
@@ -391,12 +391,15 @@ class Drive:
             if reset is not None:
                 reset()
 
-    def _adapt_beta_as_estimated(self) -> None:
-        """MDSC's beta^ adapts only on an x3 that is measured, not driven through the model by u."""
-        adapt = not self.estimator.model_x3
+    def _follow_estimator(self) -> None:
+        """What depends on whether x3 is measured or the model's: MDSC's beta^ adapts only on a
+        measured x3 (not one driven through the model by u), and the valve's hysteresis is the
+        one for that estimate's noise (rig.valve.band)."""
+        model_x3 = self.estimator.model_x3
         for ctrl in self.controllers.values():
             if hasattr(ctrl, "adapt_beta"):
-                ctrl.adapt_beta = adapt
+                ctrl.adapt_beta = not model_x3
+        self.valve.set_hysteresis(self.cfg.rig.valve.band(model_x3))
 
     def _cmd_move(self, t: float, name: str, args: dict) -> dict:
         self._refuse_unless_enabled(name)

@@ -30,5 +30,5 @@ def make_plant(cfg: Config, seed: int | None = None) -> Plant:
         coeffs = cfg.axis.linear().scaled(**dataclasses.asdict(sim.linear.mismatch))
         return LinearPlant(coeffs, cfg.loop.period, sim.sensor, sim.linear.substeps, seed)
     if sim.plant == "nonlinear":
-        return NonlinearPlant(sim.nonlinear, cfg.loop.period, sim.sensor, seed, cfg.rig.valve.hysteresis)
+        return NonlinearPlant(sim.nonlinear, cfg.loop.period, sim.sensor, seed, cfg.rig.valve.follow_band)
     raise ValueError(f"simulator.plant: unknown plant {sim.plant!r}")

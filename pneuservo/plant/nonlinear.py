@@ -100,7 +100,7 @@ class NonlinearPlant(Plant):
         self._p_max = params.p_supply - params.p_atm
         self._reg_gain = -math.expm1(-self.h / params.regulator_tau)  # exact lag over a substep
         self._dy = self.h / params.valve_switch_time
-        self.selector = ValveSelector(hysteresis)  # the HAL's band (rig.valve.hysteresis)
+        self.selector = ValveSelector(hysteresis)  # the HAL's band (rig.valve.follow_band)
         params_s = sensor or SensorParams.ideal()
         rng = np.random.default_rng(seed)
         self.sensor = PositionSensor(params_s, rng)
