@@ -44,7 +44,11 @@ class KalmanParams:
     4.80 % at worst, settles within 0.075 mm and tracks the sine to 0.74 mm RMS, with MDSC's
     beta^ held (its x3 is the model's, ``model_x3``; docs/control.md section 5). With beta^
     adapting it was 4.95 %, 0.091 mm and 1.33 mm, and q_d traded the sine against the step
-    (1.5e8: sine 1.01 mm, step 0.148 mm off; 1e7: overshoot 7.1 %, sine 1.66 mm). Modelling the regulator lag (``regulator_lag`` = 30 ms) made it far worse
+    (1.5e8: sine 1.01 mm, step 0.148 mm off; 1e7: overshoot 7.1 %, sine 1.66 mm). With beta^
+    held, 1e8 gives 3.70 %, 0.078 mm, 0.65 mm (1.5e8: 2.86 %, 0.086 mm, 0.64 mm), but over the
+    bus (tests/test_daemon_bench.py, pressure fallback) it lost 2 runs of 8 on a loaded machine
+    (one fault before the hand-over, one after), where 5e7 passed 23 of 24 (16 in a row): not
+    adopted. Modelling the regulator lag (``regulator_lag`` = 30 ms) made it far worse
     (12.7 % overshoot, 3.6 mm, 3.4 mm), and so did feeding the axis model's Coulomb friction in
     as a known force (the steady-state error rose to 0.36 mm): the disturbance d carries both.
     """

@@ -106,7 +106,8 @@ def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails
             # judged on the status below (it carries the estimates), not on the wait's own reply
             ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--wait", "--wait-timeout", "15", ok=False)
             st = wait_for(rundir, run, lambda s: s.get("motion_done") or s.get("state") == "fault")
-            assert st["state"] == "enabled" and st["x"] == pytest.approx(target, abs=0.002), st
+            why = {k: st.get(k) for k in ("state", "fault", "active_faults", "x", "beta", "D", "d0")}
+            assert st["state"] == "enabled" and st["x"] == pytest.approx(target, abs=0.002), why
         codes = [f["code"] for f in ctl(rundir, "faults")["result"]["faults"]]
         assert codes == [105], codes
     finally:
