@@ -24,7 +24,8 @@ def start(ns, d, *argv: str, stdin=None) -> subprocess.Popen:
                     text=True)
 
 
-def start_bench(ns, d, *dsp_args: str, inject: bool = False) -> tuple[subprocess.Popen, subprocess.Popen]:
+def start_bench(ns, d, *dsp_args: str, inject: bool = False,
+                run_args: tuple[str, ...] = ()) -> tuple[subprocess.Popen, subprocess.Popen]:
     """sim-plant and `run --enable` over udp_multicast in the namespace: (dsp, run)."""
     # the plant under SCHED_FIFO too (below the loop's 80): on a loaded 2-core machine a
     # SCHED_OTHER plant bunches its frames past the 10 ms sensor time-out
@@ -35,7 +36,7 @@ def start_bench(ns, d, *dsp_args: str, inject: bool = False) -> tuple[subprocess
     run = start(ns, d, "run", "-i", "udp_multicast", "-c", ns.group, "--socket",
                 str(d / "s.sock"), "--enable", "--set", "safety.overrun_max=1000",
                 # and a vCPU stall of tens of ms must not end it as a stale sensor either
-                "--set", "safety.sensor_timeout=0.25", "--set", "rig.sensor_timeout=0.25")
+                "--set", "safety.sensor_timeout=0.25", "--set", "rig.sensor_timeout=0.25", *run_args)
     return dsp, run
 
 
@@ -91,7 +92,9 @@ def test_the_daemon_keeps_control_on_position_only_after_a_pressure_sensor_fails
     loop hunted into the oscillation fault 405 in about 3 runs of 8. beta^ is now held under
     position-only estimates (MDSC.adapt_beta); tests/test_drive.py reproduces the delay in
     process."""
-    dsp, run = start_bench(netns, rundir, inject=True)
+    # The DSP's watchdog (50 ms) is the SIGKILL test's business: here a loaded machine's stall of
+    # the loop (seen: 202 in 1 run of 8) must not end the run before the control is judged.
+    dsp, run = start_bench(netns, rundir, inject=True, run_args=("--set", "rig.watchdog_timeout=0.25"))
     try:
         st = wait_for(rundir, run, lambda s: s.get("state") == "enabled")
         x0 = st["x"]
