@@ -41,9 +41,11 @@ class KalmanParams:
 
     q_d = 5e7: MDSC with this filter on the nominal nonlinear plant (seeds 0-7, the 50 mm step
     and the 1 Hz, 50 mm sine of `pneuservo robustness`, with the valve's 5 ms dwell) overshoots
-    4.80 % at worst, settles within 0.075 mm and tracks the sine to 0.74 mm RMS, with MDSC's
-    beta^ held (its x3 is the model's, ``model_x3``; docs/control.md section 5). With beta^
-    adapting it was 4.95 %, 0.091 mm and 1.33 mm, and q_d traded the sine against the step
+    1.48 % at worst, settles within 0.092 mm and tracks the sine to 0.56 mm RMS, with MDSC's
+    beta^ held (its x3 is the model's, ``model_x3``; docs/control.md section 5) and k1 = 50,
+    k2 = 150 /s. The figures below are at the former k1 = k2 = 100 /s: 4.80 %, 0.075 mm and
+    0.74 mm with beta^ held; with beta^ adapting 4.95 %, 0.091 mm and 1.33 mm, and q_d traded
+    the sine against the step
     (1.5e8: sine 1.01 mm, step 0.148 mm off; 1e7: overshoot 7.1 %, sine 1.66 mm). With beta^
     held, 1e8 gives 3.70 %, 0.078 mm, 0.65 mm (1.5e8: 2.86 %, 0.086 mm, 0.64 mm), but over the
     bus (tests/test_daemon_bench.py, pressure fallback) it lost 2 runs of 8 on a loaded machine
