@@ -4,6 +4,10 @@ estimated states): the behaviour behind issue 10's valve floors. The figures are
 
 from __future__ import annotations
 
+import shutil
+import tempfile
+from pathlib import Path
+
 import numpy as np
 
 from pneuservo import batch
@@ -43,3 +47,29 @@ def test_without_static_friction_in_the_axis_model_the_loop_relays_through_the_v
 def test_on_a_1_hz_sine_the_valve_switches_about_twice_a_reversal_at_most():
     res = _run("sine:amplitude=0.05,frequency=1", 2.0, None)
     assert _switchings(res, 1.0).max() <= 10
+
+
+def test_the_daemon_holds_the_valve_at_rest_after_a_step(tmp_path):
+    """The same through `pneuservo run` (the daemon's loop, the in-process sim, simulated time):
+    the run's summary and its recording, as a user reads them."""
+    import subprocess
+
+    from conftest import PNEUSERVO, REPO, finish, last_json
+    from pneuservo.daemon.telemetry import load as load_recording
+
+    sock = Path(tempfile.mkdtemp(prefix="psvr-", dir="/tmp")) / "s.sock"  # AF_UNIX paths are short
+    proc = subprocess.Popen(PNEUSERVO + ["run", "--socket", str(sock), "--duration", "3", "--enable",
+                                         "--trajectory", "step:height=0.05,time=0.1", "--no-realtime",
+                                         "--set", f"telemetry.directory={tmp_path}", "--record", "run.npy"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        rc, out, err = finish(proc, timeout=120)
+    finally:
+        shutil.rmtree(sock.parent, ignore_errors=True)
+    assert rc == 0, err[-2000:]
+    tracking = last_json(out)["tracking"]
+    rec = load_recording(tmp_path / "run.npy")
+    rest = rec[rec["t"] >= rec["t"][0] + 1.2]
+    assert np.count_nonzero(np.diff(rest["valve"])) <= 1  # 1.8 s at rest
+    assert np.abs(rest["x"] - rest["x_ref"]).max() < 2e-4  # measured 60 um, the reading's noise included
+    assert tracking["valve_switches"] <= 60  # measured 22, the move's; the relay (control.md 1) made hundreds
