@@ -41,7 +41,7 @@ class KalmanParams:
 
     q_d = 5e7: MDSC with this filter on the nominal nonlinear plant (seeds 0-7, the 50 mm step
     and the 1 Hz, 50 mm sine of `pneuservo robustness`, with the valve's 5 ms dwell) overshoots
-    1.48 % at worst, settles within 0.092 mm and tracks the sine to 0.56 mm RMS, with MDSC's
+    1.47 % at worst, settles within 0.071 mm and tracks the sine to 0.56 mm RMS, with MDSC's
     beta^ held (its x3 is the model's, ``model_x3``; docs/control.md section 5) and k1 = 50,
     k2 = 150 /s. The figures below are at the former k1 = k2 = 100 /s: 4.80 %, 0.075 mm and
     0.74 mm with beta^ held; with beta^ adapting 4.95 %, 0.091 mm and 1.33 mm, and q_d traded
