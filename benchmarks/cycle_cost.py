@@ -32,7 +32,6 @@ import argparse
 import collections
 import json
 import re
-import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -74,8 +73,8 @@ def measure(cycles: int, paths: tuple[str, ...], log) -> dict[str, Any]:
 
 def profile(path: str, cycles: int) -> dict[str, Any]:
     """py-spy on the loop process (1 kHz sampling) while it runs ``path`` with PROFILED."""
-    if shutil.which("py-spy") is None:
-        return {"error": "py-spy not installed (pip install py-spy)"}
+    if daemon_runs.PY_SPY is None:
+        return {"error": "py-spy not installed (pip install -e '.[bench]')"}
     with tempfile.TemporaryDirectory() as d:
         raw = Path(d) / "profile.txt"
         try:

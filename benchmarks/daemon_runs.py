@@ -32,6 +32,9 @@ REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 from rt_env import LOOP_CPU, PRIORITY
 
+# py-spy on PATH, or beside this interpreter (a venv's bin, not activated)
+PY_SPY = shutil.which("py-spy") or shutil.which("py-spy", path=str(Path(sys.executable).parent))
+
 PNEUSERVO = [sys.executable, "-m", "pneuservo.cli.main"]
 DSP_CPU = 1
 DSP_PRIORITY = 40  # sim-plant: below the loop, above everything SCHED_OTHER
@@ -99,7 +102,7 @@ def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile
         out = Path(d) / "summary.json"
         argv = _child_argv(out, d, cycles, spin_us, controller)
         if profile is not None:
-            argv = [shutil.which("py-spy") or "py-spy", "record", "--format", "raw", "-o", str(profile), "-r", "1000",
+            argv = [PY_SPY or "py-spy", "record", "--format", "raw", "-o", str(profile), "-r", "1000",
                     "--nonblocking", "--"] + argv
         timeout = cycles / 1000 + 120
         extra: dict[str, Any] = {}
