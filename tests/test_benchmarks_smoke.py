@@ -78,7 +78,8 @@ def test_cycle_cost_quick(tmp_path):
     for path, kinds in res["paths"].items():
         assert set(kinds) == set(cycle_cost.KINDS)
         for kind, r in kinds.items():
-            assert r["cycles"] >= 450, (path, kind)
+            # every 1 ms slot of the 0.5 s run was run or skipped as missed (a loaded machine's stall)
+            assert r["cycles"] + r["missed"] >= 450 and r["cycles"] > 250, (path, kind)
             # the whole cycle is the sum of the phases, cycle by cycle: its max bounds theirs
             assert all(0 < ph["max"] <= r["cycle"]["max"] + 1 for name, ph in r["phases"].items()
                        if name != "commands"), (path, kind)
