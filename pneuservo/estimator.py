@@ -368,7 +368,7 @@ class PressureEstimator(SteadyKalman):
     the piston does not move, the acceleration surface reverses u and the valve switches back:
     a relay cycle at about 90 Hz (182 switchings a second at rest with no noise at all, where
     the true states give none; docs/control.md section 1). F_s = 0 leaves the pressure force
-    whole (no friction modelled below v_s).
+    whole (no friction modelled below v_st).
     """
 
     kind = "pressure"
