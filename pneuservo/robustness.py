@@ -23,14 +23,18 @@ import numpy as np
 from hal.devices import PositionSensor, PressureSensor
 from hal.rig import Sample
 from pneuservo import batch, paper
-from pneuservo.batch.metrics import valve_switchings
+from pneuservo.batch.metrics import compute
 from pneuservo.config.schema import Config
 from pneuservo.daemon.supervisor import Supervisor
 from pneuservo.sim import Scenario
 
 SEEDS = paper.SEEDS
-REST_FROM = 1.0  # s: the step run is at rest after this (it settles within 0.1 s of the step at 0.1 s)
-RECORD = ("x_ref", "x", "x_true", "u", "x1_fb", "x2_fb", "x3_fb", "p1", "p2")
+# The at-rest window: MDSC's step run goes on to REST_TO, and its valve switchings from REST_FROM
+# (the step at 0.1 s has settled: 2 % in 0.1 s, the last 0.1 mm of stick-slip within 0.5 s) are
+# counted over 3 s, so that one switching reads 0.33 a second, not 2 as over the former 0.5 s.
+# The step's own metrics stay those of its 1.5 s (paper.py's case), on the same samples.
+REST_FROM, REST_TO = 1.0, 4.0  # s
+RECORD = ("x_ref", "x", "x_true", "u", "x1_fb", "x2_fb", "x3_fb", "p1", "p2", "valve")
 
 
 @dataclass(frozen=True)
@@ -104,20 +108,20 @@ class Result:
     trace: dict[str, np.ndarray]  # seed 0's t, x_ref, x_true (for the plots, decimated)
 
 
-def _faults(cfg: Config, run: batch.BatchRun, i: int, x0: float) -> list[str]:
+def _faults(cfg: Config, t: np.ndarray, data: dict[str, np.ndarray], i: int, x0: float) -> list[str]:
     """The daemon's supervisor replayed on column i: the distinct fault codes it raises."""
     sup = Supervisor(cfg.safety, cfg.loop.period, cfg.controller.limits)
     pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)
     s = Sample(fresh=True, age=0.0)
-    d = {k: run.data[k][:, i] for k in RECORD}
+    d = {k: data[k][:, i] for k in RECORD}
     dt = cfg.loop.period
     v_ref = np.gradient(d["x_ref"], dt)
     seen: list[str] = []
-    for k in range(run.t.size):
+    for k in range(t.size):
         s.x = float(d["x"][k]) + x0
         s.p1, s.p2 = float(d["p1"][k]), float(d["p2"][k])
         s.valid = pos.in_range(s.x) and prs.in_range(s.p1) and prs.in_range(s.p2)
-        rec = sup.check(float(run.t[k]), s, float(d["x_ref"][k]) + x0, float(d["x1_fb"][k]) + x0,
+        rec = sup.check(float(t[k]), s, float(d["x_ref"][k]) + x0, float(d["x1_fb"][k]) + x0,
                         float(d["x2_fb"][k]), float(d["x3_fb"][k]), float(d["u"][k]), 0, True, math.nan, 0,
                         float(v_ref[k]))
         if rec is not None and rec.code.name not in seen:
@@ -138,18 +142,24 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
         for part in path.split("."):
             nominal = getattr(nominal, part)
         params[path] = [t.get(path, nominal) for t in truths]
+    rest = controller == "mdsc" and case.trajectory.startswith("step")
+    duration = max(case.duration, REST_TO) if rest else case.duration
     for _, seed in rows:
         scen.append(Scenario(controller=controller, plant="nonlinear", feedback=feedback,
-                             trajectory=case.trajectory, duration=case.duration, seed=seed,
+                             trajectory=case.trajectory, duration=duration, seed=seed,
                              overrides=(("estimator.kind", estimator),)))
     res = batch.run(cfg, scen, params, record=RECORD)
     hyst = np.array([c.rig.valve.follow_band for c in res.configs])
-    m = res.metrics(case.eval_from, hysteresis=hyst).as_dict()
     t = res.t
-    rest = t >= REST_FROM
+    n = int(round(case.duration / cfg.loop.period)) + 1  # the case's own samples (noise drawn alike)
     # switchings_per_s stays metrics.compute's: inside the evaluation window (the sine's 2nd
     # second), as `pneuservo paper` counts it, past the start-up transient
-    m["rest_switchings_per_s"] = valve_switchings(np.nan_to_num(res.data["u"][rest]), hyst) / (t[-1] - REST_FROM)
+    m = compute(t[:n], *(res.data[k][:n] for k in ("x_ref", "x_true", "u")), case.eval_from, hyst).as_dict()
+    if rest:
+        valve = res.data["valve"][t >= REST_FROM - 1e-12]
+        m["rest_switchings_per_s"] = np.count_nonzero(np.diff(valve, axis=0), axis=0) / (REST_TO - REST_FROM)
+    else:
+        m["rest_switchings_per_s"] = np.full(len(rows), np.nan)
     out: dict[str, Result] = {}
     x0 = 0.5 * cfg.simulator.nonlinear.cylinder.stroke  # the nonlinear plant starts at mid stroke
     for j, mm in enumerate(mismatches):
@@ -157,8 +167,8 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
         i0 = cols[0]
         out[mm.key] = Result(
             {k: np.asarray(v, float)[cols] for k, v in m.items()},
-            [_faults(res.configs[i], res, i, x0) for i in cols],
-            {"t": t[::5], "x_ref": res.data["x_ref"][::5, i0], "x_true": res.data["x_true"][::5, i0]})
+            [_faults(res.configs[i], t, res.data, i, x0) for i in cols],  # the whole run, rest included
+            {"t": t[:n:5], "x_ref": res.data["x_ref"][:n:5, i0], "x_true": res.data["x_true"][:n:5, i0]})
     return out
 
 

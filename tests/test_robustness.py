@@ -109,3 +109,26 @@ def test_the_law_meets_the_mass_half_sine_floor_on_consistent_states():
     told = rb.run_case(config.load(None, ["axis.cylinder.mass=0.5"]), mm, sine, "mdsc", [0])
     assert ideal["mass_x0.5"].metrics["rms_error"][0] < 0.5e-3
     assert told["mass_x0.5"].metrics["rms_error"][0] < 1e-3
+
+
+def test_the_rest_window_is_3_s_of_the_valve_and_leaves_the_step_figures_as_a_1_5_s_run_has_them():
+    """MDSC's step run goes on to REST_TO for the at-rest count; its tracking figures are those of
+    the 1.5 s case itself (same noise samples), and the count is the valve's own position."""
+    from pneuservo import batch
+    from pneuservo.sim import Scenario
+
+    cfg = config.load()
+    step, _ = rb.cases()
+    assert rb.REST_TO - rb.REST_FROM >= 3.0 and step.duration < rb.REST_TO
+    got = rb.run_case(cfg, [rb.scenario("position_noise")], step, "mdsc", [3])["position_noise"]
+    truth = rb.scenario("position_noise").truth(cfg)
+    plain = batch.run(cfg, [Scenario(controller="mdsc", plant="nonlinear", trajectory=step.trajectory,
+                                     duration=step.duration, seed=3)],
+                      {k: [v] for k, v in truth.items()}, record=("x_ref", "x_true", "u")).metrics(step.eval_from)
+    for name in ("overshoot", "settling_time", "steady_state_error", "rms_error", "switchings_per_s"):
+        assert got.metrics[name][0] == pytest.approx(getattr(plain, name)[0], rel=1e-12, abs=1e-15), name
+    long = batch.run(cfg, [Scenario(controller="mdsc", plant="nonlinear", trajectory=step.trajectory,
+                                    duration=rb.REST_TO, seed=3)], {k: [v] for k, v in truth.items()},
+                     record=("valve",))
+    valve = long.data["valve"][long.t >= rb.REST_FROM, 0]
+    assert got.metrics["rest_switchings_per_s"][0] == np.count_nonzero(np.diff(valve)) / (rb.REST_TO - rb.REST_FROM)

@@ -68,8 +68,9 @@ def write_report(out: Path, doc: dict, truths: dict[str, dict]) -> None:
              "built from; the controller is not told. MDSC and PID with estimated states (the pressure-aided "
              f"filter), noise seeds {doc['seeds'][0]}-{doc['seeds'][-1]}; a claim is judged on the worst seed "
              "unless it says median. Errors are against the true position. \"Supervisor fault\": the daemon's "
-             "supervisor, replayed on every cycle of the run, raised a fault. Valve switchings at rest: after "
-             f"t = {rb.REST_FROM:g} s of the step run (the step is at 0.1 s).", "",
+             "supervisor, replayed on every cycle of the run, raised a fault. Valve switchings at rest: from "
+             f"t = {rb.REST_FROM:g} s to {rb.REST_TO:g} s of MDSC's step run (the step is at 0.1 s; the step's "
+             "own figures are those of its first 1.5 s).", "",
              f"**{sum(e['pass'] for e in scen.values())}/{len(scen)} scenarios pass every claim; "
              f"{len(failed)} claims fail.**", "",
              "| scenario | truth | claims passed | faults |", "|---|---|---|---|"]
