@@ -115,6 +115,7 @@ def test_sigterm_during_motion_writes_the_safe_output_and_exits_0(rundir):
     try:
         st = wait_for(rundir, proc, lambda s: s.get("state") == "enabled")
         assert st["controller"] == "mdsc"
+        time.sleep(0.3)  # some motion to interrupt
     finally:
         proc.send_signal(signal.SIGTERM)
     rc, out, err = finish(proc, timeout=60)
@@ -123,7 +124,10 @@ def test_sigterm_during_motion_writes_the_safe_output_and_exits_0(rundir):
     assert summary["reason"] == "SIGTERM"
     rec = load(rundir / "run.npy")
     check_safe_end(summary, rec)
-    assert rec[-2]["state"] == ENABLED and rec[-2]["voltage"] > 0.0  # it was driving until the signal
+    # It was driving until the signal: enabled in the last cycle before the safe end, with the
+    # regulator commanded while enabled (the last cycle's own u can be ~0 so soon after enable).
+    enabled = rec["state"] == ENABLED
+    assert rec[-2]["state"] == ENABLED and (rec["voltage"][enabled] > 0.0).any()
 
 
 def test_ctl_move_moves_the_piston_and_sighup_reloads(rundir):

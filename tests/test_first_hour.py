@@ -177,3 +177,21 @@ def test_ctl_record_help_states_the_rule(capsys):
     out = " ".join(help_text(capsys, "ctl", "record").split())
     assert "relative to telemetry.directory" in out and "inside it" in out
 
+
+
+@pytest.mark.parametrize("args,expected", [
+    (["ctl", "move", "nan"], "argument position: not a finite number: 'nan'"),
+    (["ctl", "move", "0.1", "--vmax", "inf"], "argument --vmax: not a finite number: 'inf'"),
+    (["simulate", "--duration", "x"], "argument --duration: not a number: 'x'"),
+    (["run", "--duration=-inf"], "argument --duration: not a finite number"),
+    (["simulate", "--controller", "psd"], "argument --controller: invalid choice: 'psd'"),
+    (["ctl"], "the following arguments are required: COMMAND"),
+    (["bogus"], "invalid choice: 'bogus'"),
+])
+def test_argument_refusals_are_one_line_and_name_the_argument(capsys, args, expected):
+    # "nan" used to pass float() and reach the daemon as JSON null, refused as "got None".
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2
+    assert err.count("\n") == 1 and expected in err and "usage:" not in err, err

@@ -19,7 +19,7 @@ import yaml
 
 from pneuservo import config as config_mod
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, finite
 from pneuservo.commission import gains, procedure, prove, report
 from pneuservo.config.loader import with_axis_file
 from pneuservo.daemon.faultlog import write_atomic
@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-realtime", action="store_true", help="on the in-process sim: run in simulated time")
     p.add_argument("--no-tune", action="store_true", help="keep the configured MDSC gains (written to controller.yaml)")
     p.add_argument("--no-prove", action="store_true", help="write the model and gains without the robustness verdict")
-    p.add_argument("--margin", type=float, default=0.02, help="kept clear of each soft end position [m] (default 0.02)")
+    p.add_argument("--margin", type=finite, default=0.02, help="kept clear of each soft end position [m] (default 0.02)")
 
 
 def main(args: argparse.Namespace) -> int:

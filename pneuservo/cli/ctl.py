@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from pneuservo.cli.main import finite
 from pneuservo.daemon.commands import COMMANDS, format_request
 from pneuservo.errors import CommandError
 
@@ -37,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "in the order pneuservo run binds them: $XDG_RUNTIME_DIR, /run/pneuservo, /tmp)")
     p.add_argument("--config", metavar="FILE", help="config file to take daemon.socket from")
     add_output_arguments(p, False)
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="reply timeout (default 5 s)")
+    p.add_argument("--timeout", type=finite, default=5.0, metavar="S", help="reply timeout (default 5 s)")
     # --json and --human also after the command (`ctl status --human`), as users type them
     after = argparse.ArgumentParser(add_help=False)
     add_output_arguments(after, argparse.SUPPRESS)
@@ -49,11 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     for name in ("status", "enable", "disable", "quick-stop", "reset-fault", "reset-estimates", "faults", "reload"):
         add(name, help=COMMANDS[name].doc)
     move = add("move", help=COMMANDS["move"].doc)
-    move.add_argument("position", type=float, help="target [m], absolute")
+    move.add_argument("position", type=finite, help="target [m], absolute")
     for opt, unit in (("vmax", "m/s"), ("amax", "m/s^2"), ("jmax", "m/s^3"), ("tolerance", "m"), ("dwell", "s")):
-        move.add_argument(f"--{opt}", type=float, metavar=unit.upper().replace("^", ""), help=f"[{unit}]")
+        move.add_argument(f"--{opt}", type=finite, metavar=unit.upper().replace("^", ""), help=f"[{unit}]")
     move.add_argument("--wait", action="store_true", help="return when the motion is complete")
-    move.add_argument("--wait-timeout", type=float, default=60.0, metavar="S", help="give up after (default 60 s)")
+    move.add_argument("--wait-timeout", type=finite, default=60.0, metavar="S", help="give up after (default 60 s)")
     traj = add("trajectory", help=COMMANDS["trajectory"].doc)
     traj.add_argument("spec", help="KIND:key=value,... e.g. sine:amplitude=0.05,frequency=1")
     ctrl = add("controller", help=COMMANDS["controller"].doc)

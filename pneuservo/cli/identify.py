@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 
 from pneuservo import config as config_mod
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, finite
 from pneuservo.commission import frequency, identify
 from pneuservo.commission.excitation import Excitation, record, rig_run, stroke_of, write_profile
 from pneuservo.errors import CommandError
@@ -33,15 +33,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--write-profile", metavar="FILE.csv",
                    help="only write the excitation as a t,x profile (for pneuservo ctl trajectory profile:file=...)")
     p.add_argument("--no-realtime", action="store_true", help="with --rig on the in-process sim: simulated time")
-    p.add_argument("--amplitude", type=float, default=0.02, help="excitation peak [m] (default 0.02)")
-    p.add_argument("--f0", type=float, default=0.5, help="lowest excitation line [Hz]")
-    p.add_argument("--f1", type=float, default=25.0, help="highest excitation line [Hz]")
-    p.add_argument("--duration", type=float, default=10.0, help="excitation run [s] (default 10)")
-    p.add_argument("--noise", type=float, help="position noise of the simulated run [m RMS]")
+    p.add_argument("--amplitude", type=finite, default=0.02, help="excitation peak [m] (default 0.02)")
+    p.add_argument("--f0", type=finite, default=0.5, help="lowest excitation line [Hz]")
+    p.add_argument("--f1", type=finite, default=25.0, help="highest excitation line [Hz]")
+    p.add_argument("--duration", type=finite, default=10.0, help="excitation run [s] (default 10)")
+    p.add_argument("--noise", type=finite, help="position noise of the simulated run [m RMS]")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--record", metavar="FILE.csv", help="save the simulated excitation run")
-    p.add_argument("--holdout", type=float, default=0.3, help="fraction of the record held out (default 0.3)")
-    p.add_argument("--segment", type=float, default=2.0, help="simulation segment [s] (default 2)")
+    p.add_argument("--holdout", type=finite, default=0.3, help="fraction of the record held out (default 0.3)")
+    p.add_argument("--segment", type=finite, default=2.0, help="simulation segment [s] (default 2)")
     p.add_argument("--method", choices=["time", "frequency"], default="time",
                    help="time: output error on u -> x (default; exact for a linear axis); frequency: fit to the "
                         "closed-loop ETFE with an actuator lag (the nonlinear rig, at a large --amplitude)")

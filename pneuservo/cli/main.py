@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import re
 import sys
@@ -47,6 +48,18 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override one config value (repeatable)")
 
 
+def finite(text: str) -> float:
+    """An argparse type: a finite float. ``float`` alone takes "nan" and "inf", which would reach
+    the daemon as JSON null (strict JSON has no such numbers) and be refused as "got None"."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return value
+
+
 def output_file(path: str | Path, option: str) -> Path:
     """An output file the command will write: its directory must exist and be writable, checked
     before any work is done; CommandError in one line otherwise."""
@@ -74,6 +87,14 @@ def output_dir(path: str | Path, option: str) -> Path:
     return path
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's refusal in one line, like every other refusal here: the usage block it prints
+    by default is what --help is for. Subparsers inherit the class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def _chosen(argv: list[str]) -> str | None:
     """The subcommand named on the command line, if any (the first word that is one)."""
     return next((a for a in argv if a in SUBCOMMANDS), None)
@@ -82,7 +103,7 @@ def _chosen(argv: list[str]) -> str | None:
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """Only the chosen subcommand's module is imported, so one command's imports never cost
     (or break) another; the full listing for --help imports them all."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="pneuservo", description="Real-time DSC/MDSC position control of a pneumatic cylinder servo.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     parser.add_argument("--version", action="version", version=f"pneuservo {version()}")

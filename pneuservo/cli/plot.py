@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pneuservo.cli.main import output_file
+from pneuservo.cli.main import finite, output_file
 from pneuservo.daemon import telemetry
 from pneuservo.errors import CommandError
 
@@ -22,8 +22,8 @@ MAX_POINTS = 20_000  # per line: more is invisible at screen resolution and slow
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="recording (.npy) or directory of recordings")
     p.add_argument("--out", metavar="PNG", help="image to write (default: FILE with .png)")
-    p.add_argument("--start", type=float, metavar="S", help="from this recorded time [s]")
-    p.add_argument("--end", type=float, metavar="S", help="up to this recorded time [s]")
+    p.add_argument("--start", type=finite, metavar="S", help="from this recorded time [s]")
+    p.add_argument("--end", type=finite, metavar="S", help="up to this recorded time [s]")
     p.add_argument("--title", help="figure title (default: the file name)")
 
 

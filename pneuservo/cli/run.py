@@ -17,14 +17,14 @@ import math
 import sys
 
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, finite
 from pneuservo.errors import CommandError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     add_bus_arguments(p)
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--duration", type=finite, metavar="S", help="stop after S seconds (default: until signalled)")
     p.add_argument("--no-realtime", action="store_true",
                    help="take no real-time measures (SCHED_FIFO, mlockall, ...); the loop still keeps time")
     p.add_argument("--socket", metavar="PATH", help="command socket path (default: daemon.socket)")

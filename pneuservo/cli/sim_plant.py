@@ -20,7 +20,7 @@ import tty
 from typing import TYPE_CHECKING
 
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, finite
 from pneuservo.errors import CommandError, RigError
 
 if TYPE_CHECKING:  # imported when run, not when the CLI builds its parser
@@ -54,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     add_bus_arguments(p)
     p.add_argument("--serial-pty", action="store_true", help="create a pty pair and serve on it (prints the path)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    p.add_argument("--duration", type=finite, metavar="S", help="stop after S seconds (default: run until signalled)")
     p.add_argument("--seed", type=int, help="plant and injection seed (default: simulator.seed)")
     p.add_argument("--realtime", type=int, metavar="PRIO", help="run under SCHED_FIFO at this priority (1-99)")
     p.add_argument("--events", metavar="FILE",

@@ -16,7 +16,7 @@ import numpy as np
 
 from pneuservo import config as config_mod
 from pneuservo import metrics, sim, trajectory
-from pneuservo.cli.main import add_config_arguments, output_file
+from pneuservo.cli.main import add_config_arguments, finite, output_file
 from pneuservo.errors import CommandError
 
 
@@ -30,10 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--feedback", choices=["ideal", "estimated"], default="estimated")
     p.add_argument("--trajectory", default="step:height=0.05,time=0.1", metavar="KIND:key=value,...")
     p.add_argument("--disturbance", metavar="KIND:key=value,...", help="external force Fw [N]")
-    p.add_argument("--noise", type=float, metavar="M", help="position sensor noise [m RMS]")
-    p.add_argument("--duration", type=float, default=1.0, metavar="S")
+    p.add_argument("--noise", type=finite, metavar="M", help="position sensor noise [m RMS]")
+    p.add_argument("--duration", type=finite, default=1.0, metavar="S")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eval-from", type=float, metavar="S", help="RMS/max error from this time (default: half)")
+    p.add_argument("--eval-from", type=finite, metavar="S", help="RMS/max error from this time (default: half)")
     p.add_argument("--out", metavar="FILE.csv")
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")

@@ -19,7 +19,7 @@ from pathlib import Path
 import yaml
 
 from pneuservo import config as config_mod
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, finite
 from pneuservo.commission import acceptance, tune
 from pneuservo.config.loader import load_section, with_axis_file
 from pneuservo.config.schema import ControllerConfig
@@ -39,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--draws", type=int, help="linear-plant models per case: the model and draws - 1 Monte Carlo "
                                              "draws (default 2, quick 1)")
     p.add_argument("--seeds", type=int, help="sensor-noise seeds 0..n-1 of the nonlinear runs (default 3)")
-    p.add_argument("--spread", type=float, default=0.2, help="relative std of the model's A, B, C, K1 (default 0.2)")
+    p.add_argument("--spread", type=finite, default=0.2, help="relative std of the model's A, B, C, K1 (default 0.2)")
     p.add_argument("--no-nonlinear", action="store_true", help="score on the linear plant only")
     p.add_argument("--acceptance", action="store_true",
                    help="compare default and tuned gains on paper.jobs() and the claims over paper.SEEDS")

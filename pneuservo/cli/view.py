@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 
-from pneuservo.cli.main import add_config_arguments
+from pneuservo.cli.main import add_config_arguments, finite
 from pneuservo.errors import CommandError
 
 
@@ -27,9 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
     p.add_argument("--socket", metavar="PATH",
                    help="the daemon's socket (default: as pneuservo ctl finds it; a daemon started later is found)")
-    p.add_argument("--rate", type=float, default=200.0, metavar="HZ",
+    p.add_argument("--rate", type=finite, default=200.0, metavar="HZ",
                    help="display rows per second (the loop's 1 kHz decimated; default 200)")
-    p.add_argument("--history", type=float, default=60.0, metavar="S",
+    p.add_argument("--history", type=finite, default=60.0, metavar="S",
                    help="seconds of telemetry a page can scroll back over (default 60)")
 
 
