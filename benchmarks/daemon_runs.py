@@ -44,11 +44,13 @@ STALLS_US = (100, 200, 500, 1000, 2000)  # the stall histogram's edges
 SPIN_US = 200.0  # realtime.spin's default: the runs are the daemon as configured
 
 
-def run_overrides(spin_us: float, controller: str | None) -> list[str]:
+def run_overrides(spin_us: float, controller: str | None, phase_cpu: bool = False) -> list[str]:
     sets = [f"realtime.priority={PRIORITY}", f"realtime.cpus=[{LOOP_CPU}]", f"realtime.spin={spin_us * 1e-6:g}",
             "safety.overrun_max=100000"]  # a burst of host stalls must not stop the measurement
     if controller:
         sets.append(f"controller.kind={controller}")
+    if phase_cpu:
+        sets.append("realtime.phase_cpu=true")
     return sets
 
 
@@ -75,32 +77,35 @@ def child(argv: list[str]) -> int:
     return code
 
 
-def _child_argv(out: Path, d: str, cycles: int, spin_us: float, controller: str | None) -> list[str]:
+def _child_argv(out: Path, d: str, cycles: int, spin_us: float, controller: str | None,
+                phase_cpu: bool = False) -> list[str]:
     argv = [sys.executable, str(Path(__file__).resolve()), "--child", str(out), "--duration", f"{cycles / 1000:g}",
             "--socket", f"{d}/s.sock", "--record", "run.npy", "--set", f"telemetry.directory={d}"]
-    for s in run_overrides(spin_us, controller):
+    for s in run_overrides(spin_us, controller, phase_cpu):
         argv += ["--set", s]
     return argv
 
 
 def run(path: str, cycles: int, spin_us: float = SPIN_US, controller: str | None = None,
-        profile: Path | None = None) -> dict[str, Any]:
+        profile: Path | None = None, phase_cpu: bool = False) -> dict[str, Any]:
     """One run of the loop on ``path`` ('sim' or 'udp'): its figures (see ``figures``).
-    ``profile``: run it under py-spy (1 kHz sampling, raw stacks written there). A run that
+    ``profile``: run it under py-spy (1 kHz sampling, raw stacks written there); ``phase_cpu``:
+    with realtime.phase_cpu, so the figures also hold each phase's thread CPU time. A run that
     fails to start (on a busy machine the service may not report in time) is tried once more."""
     try:
-        return _run(path, cycles, spin_us, controller, profile)
+        return _run(path, cycles, spin_us, controller, profile, phase_cpu)
     except RuntimeError as exc:
         print(f"daemon_runs: {path} run failed, trying once more: {str(exc)[-300:]}", file=sys.stderr, flush=True)
-        f = _run(path, cycles, spin_us, controller, profile)
+        f = _run(path, cycles, spin_us, controller, profile, phase_cpu)
         f["retried"] = True
         return f
 
 
-def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile: Path | None) -> dict[str, Any]:
+def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile: Path | None,
+         phase_cpu: bool = False) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "summary.json"
-        argv = _child_argv(out, d, cycles, spin_us, controller)
+        argv = _child_argv(out, d, cycles, spin_us, controller, phase_cpu)
         if profile is not None:
             argv = [PY_SPY or "py-spy", "record", "--format", "raw", "-o", str(profile), "-r", "1000",
                     "--nonblocking", "--"] + argv
@@ -163,6 +168,9 @@ def figures(summary: dict, cycles_asked: int, rec: np.ndarray) -> dict[str, Any]
     out["cpu_per_s"] = summary["cpu"]
     out["phases"] = {k: us(v) for k, v in loop["phases"].items()}
     out["cycle"] = us(loop["cycle"])
+    if "loop_cpu" in summary:  # realtime.phase_cpu: the same phases in thread CPU time
+        out["phases_cpu"] = {k: us(v) for k, v in summary["loop_cpu"]["phases"].items()}
+        out["cycle_cpu"] = us(summary["loop_cpu"]["cycle"])
     out["final_state"] = summary.get("state")
     work = (rec["t_read"] + rec["t_control"] + rec["t_write"]) * 1e6
     out["compute"] = {k: round(float(np.percentile(work, q, method="inverted_cdf")), 1)

@@ -65,6 +65,29 @@ SERVICE_START = 30.0  # s: a spawned interpreter importing numpy, scipy and stru
 STATE_CODES = {state: float(i) for i, state in enumerate(DriveState)}  # the telemetry's 'state' field
 
 
+class PhaseClock:
+    """The cycle's clock under ``realtime.phase_cpu`` (a diagnostic): perf_counter_ns, and the
+    thread's CPU time at the same mark, so each phase's wall time compares with what it
+    computed: a wall p99 far above the CPU p99 is preemption or a stall, not compute."""
+
+    __slots__ = ("marks", "i")
+
+    def __init__(self) -> None:
+        self.marks = [0] * 7  # c0..c6 of Loop.run
+        self.i = 0
+
+    def __call__(self) -> int:
+        self.marks[self.i] = time.thread_time_ns()
+        self.i += 1
+        return time.perf_counter_ns()
+
+    def phases(self) -> tuple[int, ...]:
+        """The six phases' CPU times [ns] of the cycle just marked; the next cycle starts."""
+        m = self.marks
+        self.i = 0
+        return m[1] - m[0], m[2] - m[1], m[3] - m[2], m[4] - m[3], m[5] - m[4], m[6] - m[5]
+
+
 class Flags:
     """What the signal handlers may touch: two booleans and the signal that stopped us."""
 
@@ -116,11 +139,15 @@ class Loop:
         self.faults_sent = 0  # drive.fault_count when the service was last sent the new faults
         self.out = None  # the drive's (reused) DriveOutput, for the stop path
         self.figures = RunFigures(timer.period * 1e-9)  # tracking error while enabled, for the summary
+        # realtime.phase_cpu: the phases' thread CPU time, in histograms of their own
+        self.cpu_stats = LoopStats(timer.period * 1e-9) if cfg.realtime.phase_cpu else None
 
     def run(self) -> int:
         cfg_rt = self.cfg.realtime
         timer, rig, drive, stats, flags = self.timer, self.rig, self.drive, self.stats, self.flags
-        clock = time.perf_counter_ns
+        cpu_stats = self.cpu_stats
+        cpu_clock = PhaseClock() if cpu_stats is not None else None
+        clock = cpu_clock or time.perf_counter_ns
         period_s = timer.period * 1e-9
         gc_every = max(1, round(cfg_rt.gc_interval / period_s))
         gc_on = cfg_rt.enabled and cfg_rt.gc != "default"
@@ -209,12 +236,14 @@ class Loop:
                 gc_due = True
             if gc_due and timer.remaining() > gc_budget:  # the first cycle with the time to spare
                 gc_due = False
-                g0 = clock()
+                g0 = time.perf_counter_ns()
                 gc.collect(1)
-                stats.record_gc(clock() - g0)
+                stats.record_gc(time.perf_counter_ns() - g0)
             c6 = clock()
             stats.record(timer.wake, timer.latency, c1 - c0, c2 - c1, c3 - c2, c4 - c3, c5 - c4, c6 - c5,
                          timer.overrun, timer.missed - stats.missed, timer.sleep_latency)
+            if cpu_clock is not None:
+                cpu_stats.record(timer.wake, 0, *cpu_clock.phases(), False)
             if self.duration is not None and t >= self.duration:
                 break
         return self.exit_code
@@ -416,7 +445,8 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
              "rig": {"voltage": loop.rig.last_voltage, "valve": float(loop.rig.last_valve), "state": loop.rig.state.value,
                      **loop.rig.stats, "refused": loop.rig.refusals()},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
-             "loop": loop.stats.summary(), "tracking": loop.figures.as_dict(t, loop.out.valve_switchings if loop.out is not None else 0)}
+             "loop": loop.stats.summary(), **({"loop_cpu": loop.cpu_stats.summary()} if loop.cpu_stats else {}),
+             "tracking": loop.figures.as_dict(t, loop.out.valve_switchings if loop.out is not None else 0)}
     loop._send_faults()  # those of the last 100 ms, before the service hears we stopped
     loop.ipc.event("stopped", **final)
     return final

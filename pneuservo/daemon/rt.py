@@ -58,6 +58,8 @@ class RealtimeConfig:
     gc: Literal["freeze", "disable", "default"] = "freeze"
     gc_interval: float = spec(1.0, gt=0, unit="s", doc="controlled gc.collect(1) at most this often")
     gc_budget: float = spec(3e-4, ge=0, unit="s", doc="... and only with this much time left in the cycle")
+    phase_cpu: bool = spec(False, doc="diagnostic: also record each phase's thread CPU time (7 "
+                                      "clock_gettime(CLOCK_THREAD_CPUTIME_ID) a cycle), beside its wall time")
 
     def check(self) -> None:
         for i, cpu in enumerate(self.cpus):
