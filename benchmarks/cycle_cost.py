@@ -15,7 +15,7 @@ runs it (benchmarks/daemon_runs.py: run_loop at SCHED_FIFO 50 on CPU 0, enabled,
   nonlinear plant (which a real rig does not run).
 The figures are Loop.run's LoopStats: p50/p99/p99.9/max of each phase (read, control,
 write, telemetry, commands, housekeeping) and of the whole cycle (their sum, housekeeping
-included), the compute from read to write (from the run's telemetry, per cycle) and the
+and the statistics' own record included), the compute from read to write (from the run's telemetry, per cycle) and the
 deadline-to-write latency. report.json's cycle_whole_p99_us is the worst controller's whole
 cycle on the bus path, housekeeping_p99_us the worst housekeeping p99 there.
 

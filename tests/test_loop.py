@@ -69,3 +69,11 @@ def test_without_phase_cpu_there_is_no_cpu_record(harness):
     loop = harness(0.05)
     loop.run()
     assert loop.cpu_stats is None
+
+
+def test_the_whole_cycle_counts_the_statistics_record(harness):
+    loop = harness(0.3)
+    loop.run()
+    s = loop.stats.summary()
+    phases = sum(h["mean"] for h in s["phases"].values())
+    assert s["cycle"]["mean"] > phases + 0.5e-6  # LoopStats.record's own time (a few us) is in the total

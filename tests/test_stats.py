@@ -104,3 +104,11 @@ def test_a_reader_attached_to_shared_stats_sees_what_the_loop_records():
     assert reader.cycles == 1000  # the reader's mapping outlives the unlink
     with pytest.raises(FileNotFoundError):
         LoopStats.attach(writer.name)
+
+
+
+def test_the_cycle_total_includes_the_records_own_time():
+    s = LoopStats(1e-3)
+    s.record(1_000_000, 5 * US, 40 * US, 20 * US, 10 * US, 5 * US, 2 * US, 1 * US, False, 0, 3 * US, 4 * US)
+    assert s.cycle.max == 82 * US  # the six phases (78 us) and the last record's 4 us
+    assert s.write_latency.max == 75 * US  # the deadline to the write: no record in it

@@ -17,7 +17,9 @@ One cycle (Timer.wait wakes it on its absolute deadline):
                          service builds the block and reads the percentiles from the shared
                          LoopStats), the new faults and a reload request a cycle later,
                          sd_notify, a controlled gc in idle time
-    stats.record()       sleep, wake and write latency and the phases' times into fixed histograms
+    stats.record()       sleep, wake and write latency and the phases' times into fixed histograms;
+                         the whole cycle's figure includes the record's own time (the
+                         previous cycle's: a record cannot time itself)
 Signal handlers only set flags, read once per cycle. The stop path (SIGTERM, SIGINT, the
 end of --duration, or an exception) disables the drive, writes the safe output (and one
 last telemetry record of it), closes the rig, stops the service (it drains its queues and
@@ -73,7 +75,7 @@ class PhaseClock:
     __slots__ = ("marks", "i")
 
     def __init__(self) -> None:
-        self.marks = [0] * 7  # c0..c6 of Loop.run
+        self.marks = [0] * 8  # c0..c7 of Loop.run
         self.i = 0
 
     def __call__(self) -> int:
@@ -82,10 +84,12 @@ class PhaseClock:
         return time.perf_counter_ns()
 
     def phases(self) -> tuple[int, ...]:
-        """The six phases' CPU times [ns] of the cycle just marked; the next cycle starts."""
+        """The six phases' and the statistics' record's CPU times [ns] of the cycle just
+        marked, as LoopStats.record takes them; the next cycle starts."""
         m = self.marks
         self.i = 0
-        return m[1] - m[0], m[2] - m[1], m[3] - m[2], m[4] - m[3], m[5] - m[4], m[6] - m[5]
+        return (m[1] - m[0], m[2] - m[1], m[3] - m[2], m[4] - m[3], m[5] - m[4], m[6] - m[5], False, 0, -1,
+                m[7] - m[6])
 
 
 class Flags:
@@ -163,6 +167,7 @@ class Loop:
         n = 0
         gc_due = False
         coded, state_code = None, 0.0  # the drive state whose telemetry code is state_code
+        t_stats = 0  # the last stats.record()'s own time: in the next cycle's total
         if self.cfg.rig.backend != "sim":
             rig.flush()  # what queued on the bus while the service started: old, and not a loss
         timer.start()
@@ -241,9 +246,10 @@ class Loop:
                 stats.record_gc(time.perf_counter_ns() - g0)
             c6 = clock()
             stats.record(timer.wake, timer.latency, c1 - c0, c2 - c1, c3 - c2, c4 - c3, c5 - c4, c6 - c5,
-                         timer.overrun, timer.missed - stats.missed, timer.sleep_latency)
+                         timer.overrun, timer.missed - stats.missed, timer.sleep_latency, t_stats)
+            t_stats = clock() - c6
             if cpu_clock is not None:
-                cpu_stats.record(timer.wake, 0, *cpu_clock.phases(), False)
+                cpu_stats.record(timer.wake, 0, *cpu_clock.phases())
             if self.duration is not None and t >= self.duration:
                 break
         return self.exit_code

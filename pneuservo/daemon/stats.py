@@ -171,7 +171,7 @@ class LoopStats:
         self.read, self.control, self.write, self.telemetry, self.commands, self.housekeeping = (
             self.phases[name] for name in PHASES)
         self._hists = tuple(hists.values())
-        self.cycle = hists["cycle"]  # the sum of the phases: wake to end of the cycle's work
+        self.cycle = hists["cycle"]  # the sum of the phases and the record: wake to end of the cycle's work
         self._last_wake = -1
         if buf[_SLOT["magic"]] != _MAGIC:  # a fresh buffer (an attached one is read as it is)
             self.reset()
@@ -246,9 +246,10 @@ class LoopStats:
 
     def record(self, wake: int, latency: int, t_read: int, t_control: int, t_write: int,
                t_telemetry: int, t_commands: int, t_housekeeping: int, overrun: bool,
-               missed: int = 0, sleep_latency: int = -1) -> None:
+               missed: int = 0, sleep_latency: int = -1, t_stats: int = 0) -> None:
         """One cycle, all in ns: the wake time and latency, each phase's compute time, the
-        sleep's return latency (-1: the cycle had no time left to sleep)."""
+        sleep's return latency (-1: the cycle had no time left to sleep) and the time the
+        last call of record() took (in the cycle's total: a record cannot time itself)."""
         self.wake_latency.record(latency)
         self.write_latency.record(latency + t_read + t_control + t_write)
         v = self._v
@@ -265,7 +266,7 @@ class LoopStats:
         self.telemetry.record(t_telemetry)
         self.commands.record(t_commands)
         self.housekeeping.record(t_housekeeping)
-        self.cycle.record(t_read + t_control + t_write + t_telemetry + t_commands + t_housekeeping)
+        self.cycle.record(t_read + t_control + t_write + t_telemetry + t_commands + t_housekeeping + t_stats)
         v[_CYCLES] += 1
         if overrun:
             v[_OVERRUNS] += 1
