@@ -57,7 +57,9 @@ def measure(cycles: int, paths: tuple[str, ...], log) -> dict[str, Any]:
             f = daemon_runs.run(path, cycles, controller=kind)
             rows[kind] = {"phases": f["phases"], "cycle": f["cycle"], "compute": f["compute"],
                           "write_latency": f["write"], "overruns": f["overruns"], "cycles": f["cycles"],
-                          "missed": f["missed"], "cpu_per_s": round(f["cpu_per_s"], 4)}
+                          "missed": f["missed"], "cpu_per_s": round(f["cpu_per_s"], 4),
+                          "placement": daemon_runs.placement_text(f["placement"]),
+                          **{k: f[k] for k in ("dsp_max_late_ms", "dsp_watchdog_trips") if k in f}}
             log(f"{path} {kind}: cycle p50/p99 {f['cycle']['p50']:.0f}/{f['cycle']['p99']:.0f} us, housekeeping p99 "
                 f"{f['phases']['housekeeping']['p99']:.0f} us, read/control/write p99 {f['phases']['read']['p99']:.0f}/"
                 f"{f['phases']['control']['p99']:.0f}/{f['phases']['write']['p99']:.0f} us")

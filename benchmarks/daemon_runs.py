@@ -7,7 +7,12 @@ histograms) to a JSON file; the benchmarks never time a copy of the cycle. Paths
 - ``sim``: the in-process simulated rig (its emulated DSP and plant tick inside read());
 - ``udp``: udp_multicast against ``pneuservo sim-plant`` (SCHED_FIFO 40 on CPU 1) in a
   private network namespace (hal.bench.netns), so no frame leaves the namespace.
-The loop runs at SCHED_FIFO PRIORITY pinned to LOOP_CPU, as cyclictest does in rt_env.
+The loop runs at SCHED_FIFO PRIORITY pinned to LOOP_CPU, as cyclictest does in rt_env. On a
+rig the DSP is other hardware; here sim-plant is placed like it: on the other core, so it
+never takes the loop's CPU (and the loop never delays its 1 kHz tick: on the loop's core,
+under the loop's priority, it ran up to ~100 ms late; benchmarks/placement.py).
+Each run records where both actually ran (``placement``, from the kernel) and sim-plant's own
+timing (``dsp_overruns``, ``dsp_max_late_ms``, ``dsp_watchdog_trips``).
 
     python benchmarks/daemon_runs.py --child OUT.json [--record R.npy] [pneuservo run options]
 """
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -73,6 +79,7 @@ def child(argv: list[str]) -> int:
     summary: dict = {}
     code = run_loop(cfg, duration=args.duration, socket=args.socket, enable=True, trajectory=TRAJECTORY,
                     record=args.record, overrides=tuple(args.overrides), summary=summary)
+    summary["placement"] = sched_of(os.getpid())  # as run_loop's real-time measures left this process
     args.child.write_text(json.dumps(jsonable(summary)))
     return code
 
@@ -87,22 +94,23 @@ def _child_argv(out: Path, d: str, cycles: int, spin_us: float, controller: str 
 
 
 def run(path: str, cycles: int, spin_us: float = SPIN_US, controller: str | None = None,
-        profile: Path | None = None, phase_cpu: bool = False) -> dict[str, Any]:
+        profile: Path | None = None, phase_cpu: bool = False, dsp_cpu: int = DSP_CPU) -> dict[str, Any]:
     """One run of the loop on ``path`` ('sim' or 'udp'): its figures (see ``figures``).
     ``profile``: run it under py-spy (1 kHz sampling, raw stacks written there); ``phase_cpu``:
-    with realtime.phase_cpu, so the figures also hold each phase's thread CPU time. A run that
+    with realtime.phase_cpu, so the figures also hold each phase's thread CPU time; ``dsp_cpu``:
+    the CPU sim-plant is pinned to (LOOP_CPU only to measure what sharing costs). A run that
     fails to start (on a busy machine the service may not report in time) is tried once more."""
     try:
-        return _run(path, cycles, spin_us, controller, profile, phase_cpu)
+        return _run(path, cycles, spin_us, controller, profile, phase_cpu, dsp_cpu)
     except RuntimeError as exc:
         print(f"daemon_runs: {path} run failed, trying once more: {str(exc)[-300:]}", file=sys.stderr, flush=True)
-        f = _run(path, cycles, spin_us, controller, profile, phase_cpu)
+        f = _run(path, cycles, spin_us, controller, profile, phase_cpu, dsp_cpu)
         f["retried"] = True
         return f
 
 
 def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile: Path | None,
-         phase_cpu: bool = False) -> dict[str, Any]:
+         phase_cpu: bool = False, dsp_cpu: int = DSP_CPU) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "summary.json"
         argv = _child_argv(out, d, cycles, spin_us, controller, phase_cpu)
@@ -114,23 +122,26 @@ def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile
         if path == "sim":
             res = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=timeout, check=False)
         else:
-            res, extra = _run_udp(argv, d, timeout)
+            res, extra = _run_udp(argv, d, timeout, dsp_cpu)
         if res.returncode != 0 or not out.exists():
             raise RuntimeError(f"the loop ({path}) failed (exit {res.returncode}): {res.stderr.strip()[-800:]}")
         summary = json.loads(out.read_text())
         f = figures(summary, cycles, np.load(Path(d) / "run.npy"))
+    f["placement"] = {"loop": summary["placement"]}
+    if "dsp_placement" in extra:
+        f["placement"]["sim-plant"] = extra.pop("dsp_placement")
     f.update(extra, path=path, spin_us=spin_us, controller=controller or "configured")
     f["frames"], f["lost"] = summary["rig"]["frames"], summary["rig"]["lost"]
     return f
 
 
-def _run_udp(argv: list[str], d: str, timeout: float) -> tuple[subprocess.CompletedProcess, dict]:
+def _run_udp(argv: list[str], d: str, timeout: float, dsp_cpu: int) -> tuple[subprocess.CompletedProcess, dict]:
     from hal.bench.netns import NetNs
 
     with NetNs() as ns:
         err = Path(d) / "sim-plant.err"
         with open(err, "w") as f:  # a file, not a pipe: nobody reads it while the loop runs
-            dsp = ns.popen(["taskset", "-c", str(DSP_CPU)] + PNEUSERVO +
+            dsp = ns.popen(["taskset", "-c", str(dsp_cpu)] + PNEUSERVO +
                            ["sim-plant", "-i", "udp_multicast", "-c", ns.group, "--realtime", str(DSP_PRIORITY)],
                            cwd=REPO, stdout=subprocess.PIPE, stderr=f, text=True)
         t_end = time.monotonic() + 60
@@ -138,16 +149,33 @@ def _run_udp(argv: list[str], d: str, timeout: float) -> tuple[subprocess.Comple
             if dsp.poll() is not None or time.monotonic() > t_end:
                 raise RuntimeError(f"sim-plant did not start: {err.read_text()[-500:]}")
             time.sleep(0.05)
+        dsp_sched = sched_of(dsp.pid)  # nsenter and taskset exec: this pid is sim-plant itself
         res = ns.run(argv + ["-i", "udp_multicast", "-c", ns.group], cwd=REPO, capture_output=True, text=True,
                      timeout=timeout)
         dsp.send_signal(signal.SIGTERM)
         dsp_out, _ = dsp.communicate(timeout=20)
-    extra = {}
+    extra: dict[str, Any] = {"dsp_placement": dsp_sched}
     for line in reversed(dsp_out.strip().splitlines()):
-        if line.startswith("{"):
-            extra["dsp_watchdog_trips"] = json.loads(line).get("watchdog_trips")
+        if line.startswith("{"):  # the emulator's own timing: its 1 kHz tick and its watchdog
+            s = json.loads(line)
+            extra.update(dsp_watchdog_trips=s.get("watchdog_trips"), dsp_overruns=s.get("overruns"),
+                         dsp_max_late_ms=s.get("max_late_ms"))
             break
     return res, extra
+
+
+def sched_of(pid: int) -> dict[str, Any]:
+    """Where a process runs, as the kernel has it: its CPUs and its scheduling class and priority."""
+    policy = os.sched_getscheduler(pid)
+    name = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR", os.SCHED_OTHER: "SCHED_OTHER"}.get(policy, str(policy))
+    return {"cpus": sorted(os.sched_getaffinity(pid)), "policy": name, "priority": os.sched_getparam(pid).sched_priority}
+
+
+def placement_text(pl: dict[str, Any]) -> str:
+    """'loop CPU 0 SCHED_FIFO 50, sim-plant CPU 1 SCHED_FIFO 40' from a run's ``placement``."""
+    def one(d: dict) -> str:
+        return f"CPU {','.join(map(str, d['cpus']))} {d['policy']} {d['priority']}"
+    return ", ".join(f"{name} {one(d)}" for name, d in pl.items())
 
 
 def us(h: dict) -> dict[str, float]:

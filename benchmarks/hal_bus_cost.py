@@ -6,7 +6,9 @@ a live emulated DSP at the other end:
 
 - sim: the in-process backend (the DSP's tick, plant included, runs inside read());
 - udp_multicast: `pneuservo sim-plant` in another process, both in a private network
-  namespace (hal.bench.netns), the loop paced at 1 kHz;
+  namespace (hal.bench.netns), the loop paced at 1 kHz; placed as in benchmarks/daemon_runs.py,
+  the loop on CPU 0 and sim-plant on CPU 1 (a DSP is other hardware: it must not share the
+  loop's core), each under SCHED_FIFO with --realtime (sim-plant 10 below the loop);
 - the emulated DSP's own tick (what sim-plant spends of its 1 ms).
 
     python benchmarks/hal_bus_cost.py [-n CYCLES] [--realtime PRIO]
@@ -31,6 +33,7 @@ from pneuservo.cli.busargs import apply_bus_arguments
 from pneuservo.config.loader import load
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def stats(name: str, samples: list[int]) -> dict:
@@ -78,8 +81,15 @@ def inside(n: int, group: str, rt: list[str]) -> list[dict]:
 
     args = argparse.Namespace(interface="udp_multicast", channel=group, bitrate=None, serial=None)
     cfg = apply_bus_arguments(load(), args)
-    dsp = subprocess.Popen([sys.executable, "-m", "pneuservo.cli.main", "sim-plant", "-i", "udp_multicast",
-                            "-c", group, *rt], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    import os
+
+    from daemon_runs import DSP_CPU, LOOP_CPU
+
+    dsp_rt = ["--realtime", str(max(1, int(rt[1]) - 10))] if rt else []
+    dsp = subprocess.Popen(["taskset", "-c", str(DSP_CPU), sys.executable, "-m", "pneuservo.cli.main", "sim-plant",
+                            "-i", "udp_multicast", "-c", group, *dsp_rt], cwd=REPO, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    os.sched_setaffinity(0, {LOOP_CPU})
     if rt:
         set_realtime(int(rt[1]))
     try:

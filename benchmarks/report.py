@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from daemon_runs import placement_text
+
 KEYS = ("loop_sleep_p99_us", "loop_sleep_p999_us", "loop_write_latency_p99_us", "loop_write_latency_p999_us",
         "cyclictest_p99_us", "cyclictest_p999_us", "cycle_whole_p99_us", "housekeeping_p99_us",
         "overruns_per_1e4_loaded", "cyclictest_beyond_slack_per_1e4_loaded", "commit", "date",
@@ -141,6 +143,7 @@ def notes(r: dict[str, Any], data: dict[str, dict | None]) -> list[str]:
             top = sorted(lat["foreign_rt_seconds"].items(), key=lambda kv: -kv[1])[:3]
             out.append("Other real-time processes ran during the latency runs (priority, command: seconds seen): "
                        + "; ".join(f"`{k}`: {v}" for k, v in top) + ".")
+    out += placement_notes(lat, cost)
     if cost and st.get("whole cycle p99") == "missed":
         kind, path = cost["cycle_whole_worst_controller"], cost["bus_path"]
         ph = cost["paths"][path][kind]["phases"]
@@ -156,6 +159,34 @@ def notes(r: dict[str, Any], data: dict[str, dict | None]) -> list[str]:
                    + ", ".join(f"{k} {v['p50']:.0f} / {v['p99']:.0f} / {v['max']:.0f}" for k, v in hk.items())
                    + " us: 1 cycle in 100 takes the status snapshot, so its cost sets the p99.")
     return out
+
+
+def placement_notes(lat: dict | None, cost: dict | None) -> list[str]:
+    """Where the loop, cyclictest and sim-plant ran, as the runs recorded it (older JSONs did not)."""
+    seen: dict[str, list[dict]] = {}
+    for sc in ("idle", "loaded"):
+        for rep in (lat or {}).get(sc, {}).get("runs", []):
+            for path in lat["paths"]:
+                if "placement" in rep[path]:
+                    seen.setdefault(placement_text(rep[path]["placement"]), []).append(rep[path])
+    for kinds in (cost or {}).get("paths", {}).values():
+        for r in kinds.values():
+            if "placement" in r:
+                seen.setdefault(r["placement"], []).append(r)
+    if not seen:
+        return []
+    runs = [r for rs in seen.values() for r in rs]
+    late = [r["dsp_max_late_ms"] for r in runs if r.get("dsp_max_late_ms") is not None]
+    trips = sum(r.get("dsp_watchdog_trips") or 0 for r in runs)
+    text = (f"Placement, as the kernel had it in each run: {'; '.join(f'{k} ({len(v)} runs)' for k, v in seen.items())}. "
+            "On the bus path sim-plant (the emulated DSP) runs on the other core, as a DSP is other hardware: it "
+            "cannot take the loop's CPU, so the loop's figures are the loop's.")
+    if late:
+        text += (f" sim-plant's own 1 kHz tick was late by at most {max(late):.1f} ms (median over the runs "
+                 f"{sorted(late)[len(late) // 2]:.2f} ms), its watchdog tripped {trips} times.")
+    if lat:
+        text += f" cyclictest ran on CPU {lat['loop_cpu']} at SCHED_FIFO {lat['priority']}, as the loop."
+    return [text]
 
 
 # -- REPORT.md --------------------------------------------------------------------------

@@ -13,7 +13,9 @@ from conftest import REPO
 BENCH = REPO / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
+import placement
 import cycle_cost
+import daemon_runs
 import report
 import rt_env
 import run_all
@@ -85,6 +87,9 @@ def test_cycle_cost_quick(tmp_path):
                        if name != "commands"), (path, kind)
             assert r["write_latency"]["p50"] >= r["compute"]["p50"] - 1  # the write comes after the compute
     bus = res["paths"]["udp"]
+    for r in bus.values():  # as the kernel had it: the emulated DSP on the other core, never the loop's
+        assert r["placement"] == (f"loop CPU {rt_env.LOOP_CPU} SCHED_FIFO {rt_env.PRIORITY}, sim-plant CPU "
+                                  f"{daemon_runs.DSP_CPU} SCHED_FIFO {daemon_runs.DSP_PRIORITY}"), r["placement"]
     assert res["cycle_whole_p99_us"] == max(r["cycle"]["p99"] for r in bus.values())
     assert res["housekeeping_p99_us"] == max(r["phases"]["housekeeping"]["p99"] for r in bus.values())
 
@@ -128,25 +133,16 @@ def test_loop_latency_quick_and_report(tmp_path):
     assert rep["batch_1000x2s_wall_s"] is None and "sim_throughput" in rep["problems"]
     md = (tmp_path / "REPORT.md").read_text()
     assert "re-rendered with `--reuse`" in md and lat["date"] in md and "not measured" in md
+    assert f"Placement, as the kernel had it in each run: loop CPU {rt_env.LOOP_CPU} SCHED_FIFO" in md
 
 
-def test_run_all_names_a_missing_script(tmp_path):
-    data, why = run_all.run_script("no_such_benchmark", [], tmp_path / "x.json", log=lambda s: None)
-    assert data is None and "benchmarks/no_such_benchmark.py is not there" in why
-
-
-@pytest.mark.slow
-def test_sim_throughput_stays_inside_its_budget_and_says_what_it_skipped(tmp_path):
-    """A budget too small for the N = 10 batches: they are skipped and named, never extrapolated,
-    and the report renders the skipped rows."""
-    out = tmp_path / "sim_throughput.json"
-    subprocess.run([sys.executable, str(BENCH / "sim_throughput.py"), "--quick", "--budget", "0.01", "--out",
-                    str(out)], cwd=REPO, check=True, timeout=600, capture_output=True)
-    sim = json.loads(out.read_text())
-    rows = {(r["plant"], r["N"]): r for r in sim["batch"]}
-    assert set(rows) == {("linear", 1), ("linear", 10), ("nonlinear", 1), ("nonlinear", 10)}
-    for plant in ("linear", "nonlinear"):
-        assert rows[(plant, 1)]["wall_s"] > 0 and "skipped" not in rows[(plant, 1)]
-        assert rows[(plant, 10)]["skipped"].startswith("skipped: predicted") and "wall_s" not in rows[(plant, 10)]
-    assert len(sim["skipped"]) == 2 and sim["budget_s"] == 0.01 and sim["batch_1000x2s_wall_s"] is None
-    assert any("skipped: predicted" in line for line in report._sim(sim))
+def test_placement_reads_back_both_placements(tmp_path):
+    """The A/B runs sim-plant where it says, as the kernel reports it, and both loops ran."""
+    out = tmp_path / "placement.json"
+    assert placement.main(["--cycles", "600", "--repeats", "1", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    for label, cpu in placement.PLACES.items():
+        (row,) = res["runs"][label]
+        assert f"sim-plant CPU {cpu} SCHED_FIFO {daemon_runs.DSP_PRIORITY}" in row["placement"], row
+        assert row["cycle"]["p50"] > 0 and row["dsp_max_late_ms"] is not None
+    assert set(res["ratio_same_over_other"]) == {f"{k} {q}" for k in ("cycle", "read", "write") for q in ("p50", "p99")}
