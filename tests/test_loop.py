@@ -77,3 +77,24 @@ def test_the_whole_cycle_counts_the_statistics_record(harness):
     s = loop.stats.summary()
     phases = sum(h["mean"] for h in s["phases"].values())
     assert s["cycle"]["mean"] > phases + 0.5e-6  # LoopStats.record's own time (a few us) is in the total
+
+
+@pytest.mark.parametrize("kind", ["pid", "dsc", "mdsc", "ffopid"])
+def test_the_cycle_keeps_no_memory(harness, kind):
+    """Blocks still allocated after a run, a long one against a short one: what the cycle
+    keeps per cycle (a list that grows, a record kept) shows as their difference. The free
+    lists and caches that a first run fills are filled by a warm-up run first."""
+    harness(0.3, f"controller.kind={kind}").run()
+
+    def kept(duration: float) -> int:
+        loop = harness(duration, f"controller.kind={kind}")
+        gc.collect()
+        before = sys.getallocatedblocks()
+        loop.run()
+        gc.collect()
+        return sys.getallocatedblocks() - before
+
+    short, long = kept(1.0), kept(4.0)
+    # measured: 40-70 blocks more for the 3000 more cycles (free lists filling, not growth);
+    # one block kept in 10 cycles would be 300
+    assert long - short < 300, (short, long)
