@@ -82,6 +82,10 @@ class PressureParams:
     measurement_noise: float | None = spec(None, gt=0, unit="m RMS", doc=_R_DOC)
     friction_velocity: float = spec(0.02, gt=0, unit="m/s", doc="smoothing of the Coulomb term's sign")
     gate: float = spec(0.0, ge=0, unit="sigma", doc=_GATE_DOC)
+    q_s: float = spec(1e-3, ge=0, unit="1/s", doc="intensity of the random walk of the force-to-acceleration "
+                      "scale s = m_model/m_true (0 = s held at 1)")
+    s_prior: float = spec(0.5, gt=0, le=10, doc="standard deviation of s at reset")
+    s_range: tuple[float, float] = spec((0.25, 4.0), gt=0, le=100, doc="projection of s")
 
 
 @dataclass(frozen=True)
@@ -369,6 +373,12 @@ class PressureEstimator(SteadyKalman):
     a relay cycle at about 90 Hz (182 switchings a second at rest with no noise at all, where
     the true states give none; docs/control.md section 1). F_s = 0 leaves the pressure force
     whole (no friction modelled below v_st).
+
+    The mass: the force per model mass is scaled by s = m_model / m_true (x2' = s F + b), which
+    a scalar Kalman filter learns from the innovation through the states' sensitivity z = dX/ds
+    while |x2| >= 2 friction_velocity (docs/control.md section 5, "The mass it was not told").
+    With the model's mass and the truth's half, x3 was half the true acceleration and the loop
+    relayed (15.6 % overshoot); learnt, 1.45 % (`pneuservo robustness`, mass x0.5, seeds 0-7).
     """
 
     kind = "pressure"
@@ -399,6 +409,10 @@ class PressureEstimator(SteadyKalman):
         Phi, Gam, Q = discretise(Ac, np.array([0, 1, 0.0]), Qc, dt)
         self._design(Phi, Q, p.gate)
         self._g = tuple(float(v) for v in Gam)
+        self._qs = p.q_s * dt
+        self._re = float(self.P[0, 0]) + self.R  # the innovation's variance
+        self._s_lo, self._s_hi = p.s_range
+        self._v_learn = 2.0 * p.friction_velocity  # tanh(2) = 0.96: the Coulomb term at its plateau
         self.reset(0.0)
 
     def reset(self, x1: float, u0: float = 0.0) -> None:
@@ -407,6 +421,10 @@ class PressureEstimator(SteadyKalman):
         self._fresh = True
         self.innovation = 0.0
         self.gate.count = 0
+        # The scale restarts at the axis model's mass: a first move relearns it within a few
+        # periods (docs/control.md section 5); z is the states' sensitivity to it.
+        self.s, self.P_s = 1.0, (self.params.s_prior**2 if self.params.q_s > 0 else 0.0)
+        self.z1 = self.z2 = self.zb = 0.0
 
     def update(self, dt: float, y: float, u: float, p1: float = math.nan,
                p2: float = math.nan) -> tuple[float, float, float]:
@@ -418,35 +436,59 @@ class PressureEstimator(SteadyKalman):
             a = a_prev
         if self._fresh:  # the first reading after reset: at rest (x2 = 0), so b balances it
             a_prev, self.b, self._fresh = a, -a, False
-        x1, x2, b = self.x1, self.x2, self.b
-        kv, vs, v_st = self.kv, self.vs, self.v_st
-        if -v_st < x2 < v_st:  # held by static friction: w such that x2' = stick(g)
-            w = self._stick(0.5 * (a_prev + a) + b - kv * x2) + kv * x2 - b
+        x1, x2, b, s = self.x1, self.x2, self.b, self.s
+        kv, vs, v_st, fs = self.kv, self.vs, self.v_st, self.fs
+        am = 0.5 * (a_prev + a)
+        # w is the input of Phi (which carries -kv x2 and b), dw its derivative in s.
+        if -v_st < x2 < v_st:  # held by static friction: x2' = stick(g)
+            f = am - kv * x2
+            g = s * f + b
+            if g > s * fs:
+                w, dw = g - s * fs + kv * x2 - b, f - fs
+            elif g < -s * fs:
+                w, dw = g + s * fs + kv * x2 - b, f + fs
+            else:
+                w, dw = kv * x2 - b, 0.0
+            learn = False
         else:
-            w = 0.5 * (a_prev + a) - self.fc * math.tanh(x2 / vs)
+            f = am - kv * x2 - self.fc * math.tanh(x2 / vs)
+            w, dw = s * f + kv * x2, f
+            learn = not -self._v_learn < x2 < self._v_learn
+        z1, z2, zb = self.z1, self.z2, self.zb
         for _ in range(self._periods(dt)):
             x1, x2, b = (f00 * x1 + f01 * x2 + f02 * b + g0 * w,
                          f10 * x1 + f11 * x2 + f12 * b + g1 * w,
                          f20 * x1 + f21 * x2 + f22 * b + g2 * w)
+            z1, z2, zb = (f00 * z1 + f01 * z2 + f02 * zb + g0 * dw,
+                          f10 * z1 + f11 * z2 + f12 * zb + g1 * dw,
+                          f20 * z1 + f21 * z2 + f22 * zb + g2 * dw)
+        P = self.P_s + self._qs
         e = y - x1
         if e == e and abs(e) != math.inf and self.gate.accept(e):
             k0, k1, k2 = self._k
             x1, x2, b = x1 + k0 * e, x2 + k1 * e, b + k2 * e
             self.innovation = e
-        self.x1, self.x2, self.b, self.a = x1, x2, b, a
+            # s: a scalar Kalman filter whose measurement is the innovation, e = z1 (s - s^) + v
+            hp = z1 * P if learn else 0.0
+            ks = hp / (z1 * hp + self._re)
+            P -= ks * hp
+            z1, z2, zb = z1 - k0 * z1, z2 - k1 * z1, zb - k2 * z1
+            ds = ks * e
+            ds = self._s_lo - s if s + ds < self._s_lo else self._s_hi - s if s + ds > self._s_hi else ds
+            # the states as they would be had s^ always been the new value (to first order)
+            s, x1, x2, b = s + ds, x1 + z1 * ds, x2 + z2 * ds, b + zb * ds
+        self.x1, self.x2, self.b, self.a, self.s, self.P_s = x1, x2, b, a, s, P
+        self.z1, self.z2, self.zb = z1, z2, zb
         if -v_st < x2 < v_st:
-            self.x3 = self._stick(a + b - kv * x2)
+            g = s * (a - kv * x2) + b
+            fs *= s
+            self.x3 = g - fs if g > fs else g + fs if g < -fs else 0.0
         else:
-            self.x3 = a - kv * x2 - self.fc * math.tanh(x2 / vs) + b
+            self.x3 = s * (a - kv * x2 - self.fc * math.tanh(x2 / vs)) + b
         return x1, x2, self.x3
 
-    def _stick(self, g: float) -> float:
-        """The acceleration of a piston at rest under the drive g [m/s^2]: what exceeds F_s / m."""
-        fs = self.fs
-        return g - fs if g > fs else g + fs if g < -fs else 0.0
-
     def signals(self) -> dict[str, float]:
-        return {"x1": self.x1, "x2": self.x2, "x3": self.x3, "b": self.b, "a_p": self.a,
+        return {"x1": self.x1, "x2": self.x2, "x3": self.x3, "b": self.b, "a_p": self.a, "s": self.s,
                 "innovation": self.innovation, "rejected": float(self.gate.rejected)}
 
     @classmethod

@@ -397,3 +397,50 @@ def test_beyond_the_breakaway_force_the_estimate_accelerates_by_the_excess():
     dp = 30.0 / CYL.S1  # 30 N of pressure force, 18 N past the breakaway force
     x1, x2, x3 = est.update(DT, 0.1, 0.0, P_ATM + dp, P_ATM)
     assert x3 == pytest.approx((30.0 - 12.0) / CYL.mass, rel=0.02)
+
+
+def _driven_mass(mass: float, params: PressureParams, T: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frictionless piston of ``mass`` [kg] (the estimator believes CYL's 1 kg) driven by a
+    pressure force reversing between +-20 N at 5 Hz, as the valve reverses it, position read
+    with SENSOR's noise: s, x3^ and the true acceleration, per sample."""
+    est = PressureEstimator(CYL, K_V, 0.0, DT, params, SENSOR)
+    rng = np.random.default_rng(3)
+    x = v = 0.0
+    est.reset(0.0)
+    s, x3, a_true = [], [], []
+    p2, F, h = P_ATM + 1e5, 0.0, DT / 10
+    for k in range(int(T / DT)):
+        side = 20.0 if math.sin(2 * math.pi * 5 * k * DT) >= 0 else -20.0
+        for _ in range(10):  # the force follows the valve through a 10 ms lag, as a regulator's
+            F += (side - F) * h / 0.01
+            a = (F - K_V * v) / mass
+            x, v = x + v * h + 0.5 * a * h * h, v + a * h
+        p1 = P_ATM + (F + 1e5 * CYL.S2) / CYL.S1
+        est.update(DT, x + rng.normal(0.0, SENSOR.noise), 0.0, p1, p2)
+        s.append(est.s)
+        x3.append(est.x3)
+        a_true.append(a)
+    return np.array(s), np.array(x3), np.array(a_true)
+
+
+def test_the_pressure_estimate_learns_the_mass_it_was_not_told():
+    # The truth weighs half the axis model's 1 kg: the same pressure force accelerates it twice
+    # as much. s = m_model / m_true is learnt from the innovation within the first reversals
+    # (measured at 0.5 s: 1.99, x3 within 4 % RMS; told the truth 1.03; twice as heavy 0.53).
+    s, x3, a = _driven_mass(0.5, PressureParams())
+    assert s[500:] == pytest.approx(2.0, rel=0.05)
+    assert rms(x3[500:] - a[500:]) < 0.1 * rms(a[500:])
+    s1, _, _ = _driven_mass(1.0, PressureParams())
+    assert s1[500:] == pytest.approx(1.0, rel=0.05)
+    s2, _, _ = _driven_mass(2.0, PressureParams())
+    assert s2[500:] == pytest.approx(0.5, rel=0.1)
+    # with q_s = 0 the scale is held at 1 (x3 = F / m_model, which the bias b only follows
+    # late): x3 was 13 % RMS off against 4 % learnt
+    s0, x30, a0 = _driven_mass(0.5, PressureParams(q_s=0.0))
+    assert np.all(s0 == 1.0)
+    assert rms(x3[500:] - a[500:]) < 0.5 * rms(x30[500:] - a0[500:])
+
+
+def test_the_learnt_scale_stays_inside_its_projection():
+    s, _, _ = _driven_mass(0.1, PressureParams(s_range=(0.5, 3.0)))
+    assert s.max() == 3.0 and s.min() >= 0.5

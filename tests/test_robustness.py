@@ -101,8 +101,8 @@ def test_position_only_mdsc_meets_issue_10s_kalman_floors_on_the_nominal_plant()
 def test_the_law_meets_the_mass_half_sine_floor_on_consistent_states():
     """benchmarks/mismatch_bounds.py's finding, on seed 0: on the moving mass x0.5 the law tracks
     the 1 Hz sine within the 1 mm floor on the true states (0.26 mm) and on the pressure-aided
-    estimates built for the true mass (0.32 mm); the bench's miss (3.3-4 mm, a relay) is the
-    estimator's x3 = F / m with the model's 1 kg (docs/control.md section 4.3)."""
+    estimates built for the true mass (0.32 mm); the bench's miss before the estimate learnt the
+    mass (3.3-4 mm, a relay) was its x3 = F / m with the model's 1 kg (docs/control.md 4.3)."""
     _, sine = rb.cases()
     mm = [rb.scenario("mass_x0.5")]
     ideal = rb.run_case(config.load(), mm, sine, "mdsc", [0], feedback="ideal")
@@ -132,3 +132,22 @@ def test_the_rest_window_is_3_s_of_the_valve_and_leaves_the_step_figures_as_a_1_
                      record=("valve",))
     valve = long.data["valve"][long.t >= rb.REST_FROM, 0]
     assert got.metrics["rest_switchings_per_s"][0] == np.count_nonzero(np.diff(valve)) / (rb.REST_TO - rb.REST_FROM)
+
+
+def test_the_estimate_that_learns_the_mass_meets_the_mass_half_step_and_sine_floors():
+    """Issue 10's tracking floors on the moving mass x0.5, MDSC with the pressure-aided estimate,
+    worst over seeds 0-7, as `pneuservo robustness` judges them: the estimator learns the scale
+    s = m_model / m_true (docs/control.md section 5) where it used F / m with the model's 1 kg
+    (15.6 % overshoot, 5.6 mm, sine 4.0 mm). Measured: 1.45 %, 0.066 mm, 0.101 s, 0.38 mm. The
+    sine's valve switchings are not met (121 a second; with the true states too: the law's gain,
+    docs/control.md section 4.3). With the scale held (q_s = 0) the step fails again."""
+    step, sine = rb.cases()
+    mm = [rb.scenario("mass_x0.5")]
+    s = rb.run_case(config.load(), mm, step, "mdsc", rb.SEEDS)["mass_x0.5"].metrics
+    n = rb.run_case(config.load(), mm, sine, "mdsc", rb.SEEDS)["mass_x0.5"].metrics
+    assert np.max(s["overshoot"]) <= 0.05
+    assert np.max(s["steady_state_error"]) <= 0.1e-3
+    assert np.max(s["settling_time"]) <= 0.5
+    assert np.max(n["rms_error"]) <= 1e-3
+    held = rb.run_case(config.load(None, ["estimator.pressure.q_s=0"]), mm, step, "mdsc", [0])["mass_x0.5"]
+    assert held.metrics["overshoot"][0] > 0.05

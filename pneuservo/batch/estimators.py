@@ -86,14 +86,16 @@ class PressureBatch:
     kind = "pressure"
 
     def __init__(self, ests: Sequence[PressureEstimator]) -> None:
-        for name in ("S1m", "S2m", "atm", "kv", "fc", "fs", "v_st", "vs"):
+        for name in ("S1m", "S2m", "atm", "kv", "fc", "fs", "v_st", "vs", "_qs", "_re", "_s_lo", "_s_hi", "_v_learn"):
             setattr(self, name, np.array([getattr(e, name) for e in ests]))
+        self.P0 = np.array([e.params.s_prior**2 if e.params.q_s > 0 else 0.0 for e in ests])
         self.f, self.g, self.k = _rows(ests, "_f"), _rows(ests, "_g"), _rows(ests, "_k")
         self.gate = _GateBatch(ests)
 
     def reset(self, x1: Array, u0: Array) -> None:
         z = np.zeros_like(x1)
         self.x1, self.x2, self.b, self.x3, self.a = x1.copy(), z, z, z, z
+        self.s, self.P_s, self.z1, self.z2, self.zb = np.ones_like(x1), self.P0.copy(), z, z, z
         self._fresh = True
         self.gate.reset()
 
@@ -108,26 +110,43 @@ class PressureBatch:
             a = np.where(np.isfinite(a), a, a_prev)
         if self._fresh:  # at rest on the first reading: b balances the pressure force
             a_prev, self.b, self._fresh = a, -a, False
-        x1, x2, b = self.x1, self.x2, self.b
-        kv, vs = self.kv, self.vs
-        held = np.abs(x2) < self.v_st  # PressureEstimator's stiction
-        w = np.where(held, self._stick(0.5 * (a_prev + a) + b - kv * x2) + kv * x2 - b,
-                     0.5 * (a_prev + a) - self.fc * np.tanh(x2 / vs))
+        x1, x2, b, s = self.x1, self.x2, self.b, self.s
+        kv, vs, fs = self.kv, self.vs, self.fs
+        am = 0.5 * (a_prev + a)
+        held = np.abs(x2) < self.v_st  # PressureEstimator's stiction and its scale s
+        fh = am - kv * x2
+        g = s * fh + b
+        up, down = g > s * fs, g < -s * fs
+        fm = am - kv * x2 - self.fc * np.tanh(x2 / vs)
+        w = np.where(held, np.where(up, g - s * fs, np.where(down, g + s * fs, 0.0)) + kv * x2 - b, s * fm + kv * x2)
+        dw = np.where(held, np.where(up, fh - fs, np.where(down, fh + fs, 0.0)), fm)
+        z1, z2, zb = self.z1, self.z2, self.zb
         x1, x2, b = (f00 * x1 + f01 * x2 + f02 * b + g0 * w,
                      f10 * x1 + f11 * x2 + f12 * b + g1 * w,
                      f20 * x1 + f21 * x2 + f22 * b + g2 * w)
+        z1, z2, zb = (f00 * z1 + f01 * z2 + f02 * zb + g0 * dw,
+                      f10 * z1 + f11 * z2 + f12 * zb + g1 * dw,
+                      f20 * z1 + f21 * z2 + f22 * zb + g2 * dw)
+        P = self.P_s + self._qs
         e = y - x1
-        e = np.where(self.gate.accept(e), e, 0.0)
+        ok = self.gate.accept(e)
+        e = np.where(ok, e, 0.0)
         k0, k1, k2 = self.k
         x1, x2, b = x1 + k0 * e, x2 + k1 * e, b + k2 * e
-        self.x1, self.x2, self.b, self.a = x1, x2, b, a
-        self.x3 = np.where(np.abs(x2) < self.v_st, self._stick(a + b - kv * x2),
-                           a - kv * x2 - self.fc * np.tanh(x2 / vs) + b)
+        hp = np.where(ok & ~held & (np.abs(self.x2) >= self._v_learn), z1 * P, 0.0)
+        ks = hp / (z1 * hp + self._re)
+        P = P - ks * hp
+        z1, z2, zb = np.where(ok, (z1 - k0 * z1, z2 - k1 * z1, zb - k2 * z1), (z1, z2, zb))
+        ds = ks * e
+        ds = np.where(s + ds < self._s_lo, self._s_lo - s, np.where(s + ds > self._s_hi, self._s_hi - s, ds))
+        s, x1, x2, b = s + ds, x1 + z1 * ds, x2 + z2 * ds, b + zb * ds
+        self.x1, self.x2, self.b, self.a, self.s, self.P_s = x1, x2, b, a, s, P
+        self.z1, self.z2, self.zb = z1, z2, zb
+        g = s * (a - kv * x2) + b
+        sfs = s * fs
+        self.x3 = np.where(np.abs(x2) < self.v_st, np.where(g > sfs, g - sfs, np.where(g < -sfs, g + sfs, 0.0)),
+                           s * (a - kv * x2 - self.fc * np.tanh(x2 / vs)) + b)
         return x1, x2, self.x3
-
-    def _stick(self, g: Array) -> Array:
-        fs = self.fs
-        return np.where(g > fs, g - fs, np.where(g < -fs, g + fs, 0.0))
 
 
 def make_batch_estimator(kind: str, ests: Sequence[object]) -> KalmanBatch | PressureBatch:
