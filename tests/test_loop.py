@@ -1,42 +1,19 @@
-"""Loop.run in-process on the simulated rig, as run_loop builds it but without the service
-process (its end of the real pipes, ring, status slot and shared LoopStats stays open here):
-the per-cycle path's own figures and allocations."""
+"""Loop.run in-process on the simulated rig (benchmarks/loop_inproc.Harness: as run_loop builds
+it, without the service process, in simulated time): the per-cycle path's figures and memory."""
 
 from __future__ import annotations
 
 import gc
 import sys
 
+import numpy as np
 import pytest
+from conftest import REPO
 
-from pneuservo.config.loader import load
-from pneuservo.daemon import ipc
-from pneuservo.daemon.commands import make_command
-from pneuservo.daemon.drive import Drive, DriveState
-from pneuservo.daemon.loop import Flags, Loop, open_rig
-from pneuservo.daemon.timer import Simulated, Timer
+sys.path.insert(0, str(REPO / "benchmarks"))
+from loop_inproc import Harness
 
-SINE = "sine:amplitude=0.05,frequency=1"
-
-
-class Harness:
-    """A Loop on the in-process sim, paced by simulated time, enabled and tracking SINE."""
-
-    def __init__(self, duration: float, *sets: str) -> None:
-        cfg = load(None, sets)
-        self.rig = open_rig(cfg)
-        drive = Drive(cfg, cfg.loop.period, rig=self.rig)
-        self.loop_end, self.service_end = ipc.make_channels(cfg)
-        self.loop = Loop(cfg, self.rig, drive, self.loop_end, Timer(cfg.loop.period, Simulated()), Flags(), duration)
-        self.loop.pending = [make_command("enable"), make_command("trajectory", {"spec": SINE})]
-
-    def run(self) -> int:
-        return self.loop.run()
-
-    def close(self) -> None:
-        self.rig.close()
-        self.loop_end.close()
-        self.service_end.close()
+from pneuservo.daemon.drive import DriveState
 
 
 @pytest.fixture
@@ -98,3 +75,20 @@ def test_the_cycle_keeps_no_memory(harness, kind):
     # measured: 40-70 blocks more for the 3000 more cycles (free lists filling, not growth);
     # one block kept in 10 cycles would be 300
     assert long - short < 300, (short, long)
+
+
+def test_the_outputs_comparison_sees_one_ulp(harness):
+    from loop_inproc import compare
+
+    h = Harness(0.2, "controller.kind=mdsc")
+    try:
+        h.run()
+        a = h.records()
+    finally:
+        h.close()
+    b = a.copy()
+    assert compare(a, b) == ""
+    b["wake_latency"][5] += 1e-6  # a timing, not an output
+    assert compare(a, b) == ""
+    b["u"][100] = np.nextafter(b["u"][100], np.inf)
+    assert compare(a, b).startswith("u differs in 1 of")

@@ -50,6 +50,15 @@ class DriveState(enum.Enum):
     FAULT = "fault"
 
 
+# The members the cycle tests, as module constants: reading one through its Enum class costs
+# ~150 ns (a metaclass attribute lookup), a global ~40 ns, and Drive.step reads about 15.
+_INIT, _DISABLED, _ENABLED, _QUICK_STOP, _FAULT = (DriveState.INIT, DriveState.DISABLED, DriveState.ENABLED,
+                                                   DriveState.QUICK_STOP, DriveState.FAULT)
+_FALLBACK, _CLIPPED, _NOT_FINITE = FaultCode.PRESSURE_FALLBACK, FaultCode.REFERENCE_CLIPPED, FaultCode.NOT_FINITE
+_MOVE, _STOP, _HOLD = Mode.MOVE, Mode.STOP, Mode.HOLD
+_VALVE_A, _DSP_FAULT = Valve.A, DspState.FAULT
+
+
 @dataclass(frozen=True)
 class DriveConfig:
     """'drive' section: the quick stop and the defaults of a move."""
@@ -163,10 +172,10 @@ class Drive:
         dt = self.dt
         sup = self.supervisor
         good = s.fresh and s.valid
-        if self.state is DriveState.INIT:
+        if self.state is _INIT:
             if not good:
                 return self._output(False)
-            self.state = DriveState.DISABLED
+            self.state = _DISABLED
             self.estimator.reset(s.x, 0.0)
             sup.jump.restart()
             self._hb_t = t
@@ -178,18 +187,18 @@ class Drive:
         self.x1, self.x2, self.x3 = est.update(dt, s.x if good else math.nan, self.u,
                                                s.p1 if pv else math.nan, s.p2 if pv else math.nan)
         fallen = getattr(est, "fallen", 0)
-        if fallen and FaultCode.PRESSURE_FALLBACK not in self.supervisor.active:
-            self.supervisor.active.add(FaultCode.PRESSURE_FALLBACK)
-            self.supervisor.record(t, FaultCode.PRESSURE_FALLBACK, f"pressure sensors {est.reason}: "
+        if fallen and _FALLBACK not in self.supervisor.active:
+            self.supervisor.active.add(_FALLBACK)
+            self.supervisor.record(t, _FALLBACK, f"pressure sensors {est.reason}: "
                                    "estimating from the position only (Kalman)", float(fallen))
             # What MDSC learnt on the failing readings (up to stuck_time of them) is not trusted,
             # and beta^ cannot learn from position-only estimates (MDSC.adapt_beta).
             self._reset_estimates()
             self._follow_estimator()
-        elif not fallen and FaultCode.PRESSURE_FALLBACK in self.supervisor.active:
-            self.supervisor.active.discard(FaultCode.PRESSURE_FALLBACK)
+        elif not fallen and _FALLBACK in self.supervisor.active:
+            self.supervisor.active.discard(_FALLBACK)
             self._follow_estimator()
-        active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
+        active = self.state is _ENABLED or self.state is _QUICK_STOP
         u_raw = 0.0
         if active:
             gen = self.gen
@@ -206,25 +215,25 @@ class Drive:
         rec = sup.check(t, s, x_ref, self.x1, self.x2, self.x3, u_raw, overruns, active, hb_age, dsp_fault, v_ref)
         if rec is not None:
             self._react(t, rec)
-        if active and u_raw != u_raw and self.state is not DriveState.FAULT:  # NaN while the edge was used up
-            self.fault(t, FaultCode.NOT_FINITE, "non-finite controller output u", 2.0)
-        if active and self.gen.clipped and FaultCode.REFERENCE_CLIPPED not in sup.active:
-            sup.active.add(FaultCode.REFERENCE_CLIPPED)
-            sup.record(t, FaultCode.REFERENCE_CLIPPED,
+        if active and u_raw != u_raw and self.state is not _FAULT:  # NaN while the edge was used up
+            self.fault(t, _NOT_FINITE, "non-finite controller output u", 2.0)
+        if active and self.gen.clipped and _CLIPPED not in sup.active:
+            sup.active.add(_CLIPPED)
+            sup.record(t, _CLIPPED,
                        f"reference stopped at the software end positions [{self.gen.x_min:.6g}, "
                        f"{self.gen.x_max:.6g}] m", x_ref)
         elif not self.gen.clipped:
-            sup.active.discard(FaultCode.REFERENCE_CLIPPED)
-        if self.state is DriveState.QUICK_STOP and self.gen.finished:
-            self.state = DriveState.DISABLED
-        active = self.state is DriveState.ENABLED or self.state is DriveState.QUICK_STOP
+            sup.active.discard(_CLIPPED)
+        if self.state is _QUICK_STOP and self.gen.finished:
+            self.state = _DISABLED
+        active = self.state is _ENABLED or self.state is _QUICK_STOP
         self.u_raw = u_raw
         if active:
             # The valve's rule (hysteresis, dwell, holding at rest), then the law learns the
             # command actually applied (control.md section 1).
             u = self.u_cmd = sup.clamp_and_slew(u_raw, dt)
             g = self.gen
-            at_rest = g.finished and g.mode is not Mode.STOP
+            at_rest = g.finished and g.mode is not _STOP
             self.u = self.valve.apply(u, dt, self.holding.update(dt, self.x1 - g.ref.x, at_rest))
             self.controller.applied(self.u)
         else:
@@ -239,7 +248,7 @@ class Drive:
         o.x1, o.x2, o.x3 = self.x1, self.x2, self.x3
         o.fault = int(self.latched.code) if self.latched is not None else 0
         o.motion_done = active and self._motion_done()
-        o.valve = 1 if self.valve.valve == Valve.A else -1
+        o.valve = 1 if self.valve.valve == _VALVE_A else -1
         o.valve_switchings = self.valve.switchings
         c = self.controller
         if c.kind == "mdsc":
@@ -250,11 +259,11 @@ class Drive:
 
     def _motion_done(self) -> bool:
         g = self.gen
-        if g.mode is Mode.HOLD:
+        if g.mode is _HOLD:
             return True
-        if not g.finished or g.mode is Mode.STOP:
+        if not g.finished or g.mode is _STOP:
             return False
-        target = g.target if g.mode is Mode.MOVE else g.ref.x
+        target = g.target if g.mode is _MOVE else g.ref.x
         if abs(self.x - target) > self.tolerance:
             self._band_since = math.nan
             return False
@@ -271,7 +280,7 @@ class Drive:
         if hb is not self._hb:
             self._hb, self._hb_t = hb, t
         st = rig.dsp_status
-        code = (st.fault_code or -1) if st is not None and st.state == DspState.FAULT else 0
+        code = (st.fault_code or -1) if st is not None and st.state == _DSP_FAULT else 0
         return t - self._hb_t, code
 
     def _react(self, t: float, rec: FaultRecord) -> None:
