@@ -111,6 +111,32 @@ def bus_rows(interface: str, channel: str, n: int, kernel_filter: bool = True) -
     return rows
 
 
+def recv_rows(channel: str, n: int) -> list[Row]:
+    """The A/B of one udp_multicast datagram's receive, alternating call by call: python-can's
+    ``bus.recv(0)`` (select, recvmsg with its timestamp, unpack, the receive wrapper) against
+    the link's own read of the bus's socket with python-can's ``unpack_message`` (CanLink)."""
+    cfg = CanConfig(interface="udp_multicast", channel=channel, node_id=1)
+    with CanLink(cfg, "pc") as pc, CanLink(cfg, "dsp") as dsp:
+        drain(pc)
+        frame = SensorFrame(0, 0.1, 2e5, 3e5)
+        ways = {"python-can bus.recv(0)": lambda i: pc._bus.recv(0),
+                "CanLink: socket recv + python-can unpack_message": lambda i: pc._recv_raw()}
+        rows = {name: [] for name in ways}
+        clock = time.perf_counter_ns
+        for i in range(n):
+            name = list(ways)[i % 2]
+            dsp.send(frame)
+            wait_readable(pc)
+            t0 = clock()
+            got = ways[name](i)
+            rows[name].append(clock() - t0)
+            if got is None:
+                print(f"warning: {name}: nothing received", file=sys.stderr)
+    return [{"name": f"udp_multicast: receive one datagram, {name}", "n": len(v),
+             "median_us": statistics.median(v) / 1e3, "p99_us": sorted(v)[int(0.99 * (len(v) - 1))] / 1e3}
+            for name, v in rows.items()]
+
+
 def merge(a: Row, b: Row) -> Row:
     """Two halves of one measurement (interleaved with the other side of an A/B): their medians'
     mean and the worse p99."""
@@ -174,7 +200,8 @@ def main() -> int:
     meta = provenance("benchmarks/hal_cost.py", sys.argv[1:])
     if args.udp_only:  # the A/B of the kernel filter, interleaved twice (same machine state)
         rows = [bus_rows("udp_multicast", args.group, args.n // 2, kf) for kf in (False, True, False, True)]
-        print(json.dumps([merge(a, b) for a, b in zip(rows[0] + rows[1], rows[2] + rows[3])]))
+        print(json.dumps([merge(a, b) for a, b in zip(rows[0] + rows[1], rows[2] + rows[3])]
+                         + recv_rows(args.group, args.n)))
         return 0
     rows = codec_rows(args.n) + bus_rows("virtual", f"bench-{uuid.uuid4().hex[:8]}", args.n)
     if not args.no_udp:

@@ -38,6 +38,12 @@ class Status(enum.IntFlag):
     INJECTED = 64  # a fault injection is active (bench only)
 
 
+# Every Status by its int (the wire's 7 bits) and every Valve by its: a tuple index on the
+# per-frame path instead of an enum call, which is Python code (~0.5 us a call).
+STATUS = tuple(Status(v) for v in range(1 << 7))
+VALVES = (Valve.B, Valve.A)
+
+
 @dataclass(slots=True)
 class SensorFrame:
     """DSP -> PC at 1 kHz: one consistent sample."""

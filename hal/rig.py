@@ -42,13 +42,14 @@ from hal.config import RigConfig
 from hal.devices import PositionSensor, PressureSensor, Regulator, Valve
 from hal.link import Link
 from hal.protocol.can_codec import refusals
-from hal.messages import CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, SensorFrame, Status
+from hal.messages import STATUS, CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, SensorFrame, Status
 from hal.messages import Valve as ValvePosition
 from pneuservo.errors import CommandError, RigError
 from hal.resource import Closeable
 
 
 _REBOOTED = int(Status.REBOOTED)
+_SENSOR_FAULT = int(Status.SENSOR_FAULT)
 BUS_ERROR = 209  # pneuservo.daemon.supervisor.FaultCode.BUS_ERROR
 E2E_REFUSED = 210  # pneuservo.daemon.supervisor.FaultCode.E2E_REFUSED
 
@@ -299,11 +300,11 @@ class Rig(Closeable):
         s.x, s.p1, s.p2 = x, p1, p2
         s.valid = self.position.in_range(x)
         s.pressure_valid = self.pressure.in_range(p1) and self.pressure.in_range(p2)
-        status = Status(frame.status)
-        if not s.valid:
-            status |= Status.SENSOR_FAULT
+        if s.valid:
+            s.status = STATUS[frame.status]  # a Status already from the codec; an index, not an enum call
+        else:
+            s.status = STATUS[frame.status | _SENSOR_FAULT]
             self.stats["out_of_range"] += 1
-        s.status = status
 
     def write(self, u: float) -> None:
         """Send this cycle's command for the signed regulator pressure u [Pa gauge]."""

@@ -13,9 +13,9 @@ from conftest import REPO
 BENCH = REPO / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
-import placement
 import cycle_cost
 import daemon_runs
+import placement
 import report
 import rt_env
 import run_all
@@ -146,3 +146,4 @@ def test_placement_reads_back_both_placements(tmp_path):
         assert f"sim-plant CPU {cpu} SCHED_FIFO {daemon_runs.DSP_PRIORITY}" in row["placement"], row
         assert row["cycle"]["p50"] > 0 and row["dsp_max_late_ms"] is not None
     assert set(res["ratio_same_over_other"]) == {f"{k} {q}" for k in ("cycle", "read", "write") for q in ("p50", "p99")}
+

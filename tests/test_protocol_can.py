@@ -6,7 +6,7 @@ import dataclasses
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hal.messages import (
@@ -217,6 +217,32 @@ def test_any_mutation_of_a_frame_is_refused(data: st.DataObject) -> None:
         frame = data.draw(st.binary(max_size=64).filter(lambda b: len(b) != FRAME_LENGTH).map(lambda b: (frame + b)[:len(b)]))
     assert pc.decode(arb, frame) is None
     assert pc.stats["decoded"] == 0
+
+
+@settings(max_examples=500)  # cheap, and a tag with one byte set at one place is 1 case in ~130
+@given(st.data())
+def test_the_verdict_on_crc_and_mac_is_the_e2e_definition(data: st.DataObject) -> None:
+    """The codec checks CRC and tag on the frame read as one integer; whatever the tag (intact,
+    zero, one byte set, random) and the CRC (kept or re-sealed over the change), bytes or bytearray (what
+    python-can hands over), it takes exactly the frames hal.protocol.e2e's definition takes."""
+    key = data.draw(st.sampled_from([None, KEY]))
+    pc, dsp = pair(key=key)
+    arb, sealed = dsp.encode(data.draw(DSP_MSGS))
+    frame = bytearray(sealed)
+    tag = data.draw(st.sampled_from(["intact", "zero", "one byte", "random"]))
+    if tag in ("zero", "one byte"):
+        frame[24:] = bytes(8)
+        if tag == "one byte":
+            frame[24 + data.draw(st.integers(0, 7))] = data.draw(st.integers(1, 255))
+    elif tag == "random":
+        frame[24:] = data.draw(st.binary(min_size=8, max_size=8))
+    if data.draw(st.booleans()):
+        frame[:4] = crc32_e2e(arb, bytes(frame)).to_bytes(4, "little")
+    crc_ok = int.from_bytes(frame[:4], "little") == crc32_e2e(arb, bytes(frame))
+    tag_ok = bytes(frame[24:]) == (bytes(8) if key is None else mac(key, arb, bytes(frame[4:24])))
+    kind = data.draw(st.sampled_from([bytes, bytearray]))
+    assert (pc.decode(arb, kind(frame)) is not None) == (crc_ok and tag_ok)
+    assert pc.stats["crc"] == (not crc_ok) and pc.stats["mac"] == (crc_ok and not tag_ok)
 
 
 def test_crc_binds_the_frame_to_its_id() -> None:

@@ -1,7 +1,13 @@
 """CanLink: the protocol on any python-can bus (socketcan, virtual, udp_multicast, adapters).
 
 Reads with ``bus.recv(timeout=0)`` from the caller's loop, no Notifier thread, so the 1 kHz
-loop owns its process. Only the other side's IDs are received: by the bus's own filters where
+loop owns its process. On udp_multicast, where each frame is one datagram on the bus's own
+socket, the link reads that socket itself once ``select.poll`` says a datagram waits and
+unpacks it with python-can's own ``unpack_message``: python-can's recv around it (select
+again, recvmsg with a kernel timestamp nobody here reads, the receive wrapper's time and
+filter and log calls) cost as much again (22 against 11 us, benchmarks/hal_cost.py). Sends
+go through ``bus.send`` with one reused can.Message per ID (python-can packs it in the call):
+no Message is built per frame; a CAN log (rig.can.log_file) gets a message of its own. Only the other side's IDs are received: by the bus's own filters where
 the driver filters in the kernel or the adapter (socketcan, ...), on udp_multicast by a BPF
 socket filter (hal.drivers.udp_filter: every bus there hears its own frames), here otherwise.
 python-can's software filtering is not used: its ``recv(0)`` returns None on a frame it
@@ -16,10 +22,13 @@ cannot unpack (a udp_multicast datagram that is not msgpack) is Malformed.
 
 from __future__ import annotations
 
+import os
 import select
+import socket
 import time
 
 import can
+from can.interfaces.udp_multicast.utils import unpack_message
 
 from hal.config import CanConfig, E2EConfig, RigConfig
 from hal.link import SKIP, Link, Malformed, Role, codec_options
@@ -60,6 +69,9 @@ class CanLink(Link):
                     pass  # filtered here, as on any other software-filtered bus
             self._ready = select.poll()
             self._ready.register(bus.fileno(), select.POLLIN)
+            # the bus's socket under a descriptor of our own (closed with the link), read directly
+            self._sock = socket.socket(fileno=os.dup(bus.fileno()))
+            self._max_datagram = getattr(getattr(bus, "_multicast", None), "max_buffer", 4096)
         self._logger: can.Listener | None = None
         if cfg.log_file:
             try:
@@ -70,6 +82,7 @@ class CanLink(Link):
         self.channel = cfg.channel
         self._tx_ids = frozenset(e.arb_id for e in codec.entries.values()) - frozenset(codec.rx_ids())
         self._recent: dict[bytes, None] = {}  # CRCs of the frames sent lately: what an echo must match
+        self._tx_msgs: dict[int, can.Message] = {}  # one per ID, reused for every send
         super().__init__(codec, role)
         self.max_rx = e2e.max_rx_frames
         self._link_stats["echo"] = 0
@@ -79,24 +92,33 @@ class CanLink(Link):
         return cls(rig_cfg.can, role, rig_cfg.e2e)
 
     def _send_raw(self, unit: tuple[int, bytes]) -> None:
-        msg = can.Message(arbitration_id=unit[0], data=unit[1], is_extended_id=False, is_fd=True,
-                          bitrate_switch=True, channel=self.channel)
+        msg = self._tx_msgs.get(unit[0]) if self._logger is None else None
+        if msg is None:
+            msg = can.Message(arbitration_id=unit[0], data=unit[1], is_extended_id=False, is_fd=True,
+                              bitrate_switch=True, channel=self.channel)
+            if self._logger is None:
+                self._tx_msgs[unit[0]] = msg
+        else:
+            msg.data = unit[1]  # bytes of the right length (32): dlc stays
         try:
             self._bus.send(msg, timeout=0)
         except can.CanError as exc:
             raise OSError(str(exc)) from exc
-        recent = self._recent
-        recent[unit[1][:4]] = None
-        if len(recent) > 256:
-            del recent[next(iter(recent))]
+        if not self.kernel_filter:  # with it, our echoes never come back to be told apart
+            recent = self._recent
+            recent[unit[1][:4]] = None
+            if len(recent) > 256:
+                del recent[next(iter(recent))]
         if self._logger is not None:
             msg.timestamp = time.time()
             msg.is_rx = False
             self._logger(msg)
 
     def _recv_raw(self) -> tuple[int, bytes] | object | None:
-        if self._ready is not None and not self._ready.poll(0):
-            return None
+        if self._ready is not None:
+            if not self._ready.poll(0):
+                return None
+            return self._recv_datagram()
         try:
             msg = self._bus.recv(timeout=0)
         except can.CanError as exc:
@@ -106,8 +128,23 @@ class CanLink(Link):
             raise Malformed(f"{self.channel}: {exc}: {type(cause).__name__}") from exc  # e.g. not msgpack
         except (ValueError, TypeError) as exc:  # a driver that parses the frame itself
             raise Malformed(f"{self.channel}: {exc}") from exc
-        if msg is None:
+        return None if msg is None else self._accept(msg)
+
+    def _recv_datagram(self) -> tuple[int, bytes] | object | None:
+        """One udp_multicast datagram from the bus's socket, unpacked as python-can does."""
+        try:
+            data = self._sock.recv(self._max_datagram, socket.MSG_DONTWAIT)
+        except BlockingIOError:
             return None
+        try:
+            msg = unpack_message(data, check=True)
+        except Exception as exc:  # noqa: BLE001 - python-can's own recv wraps any of them alike
+            raise Malformed(f"{self.channel}: could not unpack received message: {type(exc).__name__}") from exc
+        if self._logger is not None:
+            msg.timestamp = time.time()  # the receive time, as python-can's recv stamps it
+        return self._accept(msg)
+
+    def _accept(self, msg: can.Message) -> tuple[int, bytes] | object:
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.arbitration_id not in self._rx_ids:
             if msg.arbitration_id in self._tx_ids and not msg.is_extended_id:
                 if self._recent.pop(bytes(msg.data[:4]), 1) is None:
@@ -129,6 +166,8 @@ class CanLink(Link):
         return fd if fd >= 0 else None
 
     def _close(self) -> None:
+        if self._ready is not None:
+            self._sock.close()
         try:
             self._bus.shutdown()
         finally:

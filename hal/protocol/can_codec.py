@@ -51,7 +51,8 @@ from hal.messages import (
     InjectKind,
     Message,
     SensorFrame,
-    Status,
+    STATUS,
+    VALVES,
     Valve,
 )
 from hal.protocol.e2e import GAP, MAC_BYTES, MASK32, REPLAY, STALE, Freshness, crc_init, mac
@@ -63,6 +64,7 @@ DBC_BASE_ID = 0x100
 FRAME_LENGTH = 32
 HEADER = ("CRC", "Counter", "Timestamp", "MAC")  # the E2E fields, the codec's own
 _MAC_AT = FRAME_LENGTH - MAC_BYTES
+_MAC_SHIFT = _MAC_AT * 8
 _F32 = struct.Struct("<f")
 _F32_MAX = 3.4028234663852886e38
 
@@ -189,19 +191,19 @@ _MAPS: dict[str, tuple[tuple[str, ...], ToValues, FromValues]] = {
     "SensorFrame": (
         ("Seq", "Status", "Position", "P1", "P2"),
         lambda m: (m.seq & MASK32, int(m.status), m.x, m.p1, m.p2),
-        lambda v: SensorFrame(v[0], v[2], v[3], v[4], Status(v[1])),
+        lambda v: SensorFrame(v[0], v[2], v[3], v[4], STATUS[v[1]]),
     ),
     "CommandFrame": (
         ("Seq", "Valve", "Enable", "Voltage"),
         lambda m: (m.seq & MASK32, int(m.valve), 1 if m.enable else 0, m.voltage),
-        lambda v: CommandFrame(v[0], v[3], Valve(v[1]), bool(v[2])),
+        lambda v: CommandFrame(v[0], v[3], VALVES[v[1]], v[2] == 1),
     ),
     "HeartbeatPc": (_HB, lambda m: (int(m.state), m.node, m.uptime), lambda v: Heartbeat(v[1], DspState(v[0]), v[2])),
     "HeartbeatDsp": (_HB, lambda m: (int(m.state), m.node, m.uptime), lambda v: Heartbeat(v[1], DspState(v[0]), v[2])),
     "DspStatus": (
         ("State", "Flags", "FaultCode", "RxOk", "RxBad", "WatchdogTrips"),
         lambda m: (int(m.state), int(m.flags), m.fault_code, m.rx_ok & MASK32, m.rx_bad & 0xFFFF, m.watchdog_trips & 0xFF),
-        lambda v: DspStatus(DspState(v[0]), Status(v[1]), v[3], v[4], v[5], v[2]),
+        lambda v: DspStatus(DspState(v[0]), STATUS[v[1]], v[3], v[4], v[5], v[2]),
     ),
     "Fault": (("Code", "Value"), lambda m: (m.code, m.value), lambda v: Fault(v[0], v[1])),
     "DspConfig": (
@@ -351,19 +353,17 @@ class CanCodec:
         if len(data) != FRAME_LENGTH:
             stats["bad_length"] += 1
             return None
-        view = memoryview(data)
-        if int.from_bytes(view[:4], "little") != binascii.crc32(view[4:], e.crc0):
+        raw = int.from_bytes(data, "little")  # the whole frame: the header's fields and the signals are shifts of it
+        if raw & MASK32 != binascii.crc32(memoryview(data)[4:], e.crc0):
             stats["crc"] += 1
             return None
-        tag = bytes(view[_MAC_AT:])
         if self.key is None:
-            if any(tag):  # the sender has a key and we have none: say so rather than accept unchecked
+            if raw >> _MAC_SHIFT:  # the sender has a key and we have none: say so rather than accept unchecked
                 stats["mac"] += 1
                 return None
-        elif not hmac.compare_digest(tag, mac(self.key, arbitration_id, bytes(view[4:_MAC_AT]))):
+        elif not hmac.compare_digest(bytes(data[_MAC_AT:]), mac(self.key, arbitration_id, bytes(data[4:_MAC_AT]))):
             stats["mac"] += 1
             return None
-        raw = int.from_bytes(data, "little")
         fresh = self.fresh[e.sender]
         lost = fresh.check((raw >> 32) & MASK32, (raw >> 64) & MASK32, self.clock())
         if lost < 0:

@@ -21,10 +21,10 @@ State machine (hal.messages.DspState):
   ``rig.overpressure`` (its pressure switch), while ACTIVE; outputs safe, latched until a
   DspConfig with ``reset_fault``;
 - BOOT: after an injected reboot the DSP is silent and deaf for ``rig.reboot_time``, then
-  restarts with its sample number at 0 and Status.REBOOTED set for one status period.
+  restarts with its sample number at 0 and _REBOOTED set for one status period.
 
 Out-of-range commands (voltage outside the calibration, an unknown valve position) are
-counted in ``rx_bad``, flagged with Status.CMD_REJECTED until the next status, reported once
+counted in ``rx_bad``, flagged with _CMD_REJECTED until the next status, reported once
 per status period as Fault(CMD_RANGE), and never applied: the previous command stays.
 
 ``events`` keeps (tick, what) for every injection, every change of state and every safe
@@ -42,13 +42,18 @@ from collections import deque
 
 from hal.config import RigConfig
 from hal.devices import PositionSensor, PressureSensor, Regulator
-from hal.messages import (CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, Inject, InjectKind,
-                          Message, SensorFrame, Status, Valve)
+from hal.messages import (STATUS, VALVES, CommandFrame, DspConfig, DspState, DspStatus, Fault, Heartbeat, Inject,
+                          InjectKind, Message, SensorFrame, Status, Valve)
 from pneuservo.config.schema import Config
 import pneuservo.plant as plants
 from pneuservo.plant.base import Plant
 
 _FOREVER = 1 << 62
+# The status flags as plain ints: the DSP sets and clears several every tick, and IntFlag's
+# operators are Python code; the frames carry the Status member (hal.messages.STATUS).
+_WATCHDOG, _SENSOR_FAULT, _CMD_REJECTED, _OVERPRESSURE, _END_STOP, _REBOOTED, _INJECTED = (
+    int(f) for f in (Status.WATCHDOG, Status.SENSOR_FAULT, Status.CMD_REJECTED, Status.OVERPRESSURE,
+                     Status.END_STOP, Status.REBOOTED, Status.INJECTED))
 MAX_DELAY = 1.0  # [s] longest injectable sensor delay
 EVENTS = 256  # events kept when nobody drains them
 
@@ -120,7 +125,7 @@ class EmulatedDSP:
         self.seq = 0
         self.boot_tick = self.ticks
         self.last_cmd_tick = self.ticks
-        self.flags = Status.REBOOTED
+        self._flags = _REBOOTED
         self.fault_code = FaultCode.NONE
         self._rejected_reported = False
         self._outputs_safe()
@@ -138,6 +143,11 @@ class EmulatedDSP:
         self.stuck_p = (0.0, 0.0)
         self.delayed: deque[tuple[int, Message]] = deque()
         self.rebooting_until = 0
+
+    @property
+    def flags(self) -> Status:
+        """The status flags the next frames carry."""
+        return STATUS[self._flags]
 
     @property
     def t(self) -> float:
@@ -196,13 +206,13 @@ class EmulatedDSP:
             self._outputs_safe()
             return
         self.state = DspState.ACTIVE
-        self.flags &= ~Status.WATCHDOG
+        self._flags &= ~_WATCHDOG
         self.voltage = float(cmd.voltage)
-        self.valve = Valve(cmd.valve)
+        self.valve = VALVES[cmd.valve]
 
     def _reject(self, value: float) -> None:
         self.rx_bad += 1
-        self.flags |= Status.CMD_REJECTED
+        self._flags |= _CMD_REJECTED
         if not self._rejected_reported:
             self._rejected_reported = True
             self._faults.append(Fault(FaultCode.CMD_RANGE, value))
@@ -217,7 +227,7 @@ class EmulatedDSP:
         if msg.reset_fault and self.state == DspState.FAULT:
             self.state = DspState.SAFE
             self.fault_code = FaultCode.NONE
-            self.flags &= ~(Status.SENSOR_FAULT | Status.OVERPRESSURE)
+            self._flags &= ~(_SENSOR_FAULT | _OVERPRESSURE)
         if self.state != DspState.ACTIVE:
             self._outputs_safe()
 
@@ -312,9 +322,9 @@ class EmulatedDSP:
         if (self.ticks - self.boot_tick) % self.status_ticks == 0:
             if not (self.until[InjectKind.HEARTBEAT] and self._active(InjectKind.HEARTBEAT)):
                 out.append(Heartbeat(self.node, self.state, self.uptime))
-            out.append(DspStatus(self.state, self.flags, self.rx_ok, self.rx_bad + self.link_bad,
+            out.append(DspStatus(self.state, STATUS[self._flags], self.rx_ok, self.rx_bad + self.link_bad,
                                  self.watchdog_trips, int(self.fault_code)))
-            self.flags &= ~(Status.CMD_REJECTED | Status.REBOOTED)
+            self._flags &= ~(_CMD_REJECTED | _REBOOTED)
             self._rejected_reported = False
         if self._faults:
             out.extend(self._faults)
@@ -333,7 +343,7 @@ class EmulatedDSP:
         if self.state == DspState.ACTIVE and self.ticks - self.last_cmd_tick >= self.watchdog_ticks:
             self.state = DspState.SAFE
             self._outputs_safe()
-            self.flags |= Status.WATCHDOG
+            self._flags |= _WATCHDOG
             self.watchdog_trips += 1
             self.fault_code = FaultCode.WATCHDOG
             self._faults.append(Fault(FaultCode.WATCHDOG, (self.ticks - self.last_cmd_tick) * self.dt))
@@ -367,35 +377,35 @@ class EmulatedDSP:
             p1 = self.magnitude[InjectKind.OVERPRESSURE]
             injected = True
         if until[InjectKind.END_STOP] and self._active(InjectKind.END_STOP):
-            self.flags |= Status.END_STOP
+            self._flags |= _END_STOP
             injected = True
         else:
-            self.flags &= ~Status.END_STOP
+            self._flags &= ~_END_STOP
         p = p1 if p1 > p2 else p2
         if p > self.cfg.rig.overpressure:  # the DSP's own pressure switch: latched like a range fault
-            self.flags |= Status.OVERPRESSURE
+            self._flags |= _OVERPRESSURE
             if self.state == DspState.ACTIVE:
                 self.state = DspState.FAULT
                 self._outputs_safe()
                 self.fault_code = FaultCode.OVERPRESSURE
                 self._faults.append(Fault(FaultCode.OVERPRESSURE, p))
         elif self.state != DspState.FAULT:
-            self.flags &= ~Status.OVERPRESSURE
+            self._flags &= ~_OVERPRESSURE
         if not self.position.in_range(x):  # pressures: the PC falls back to position only
-            self.flags |= Status.SENSOR_FAULT
+            self._flags |= _SENSOR_FAULT
             if self.state == DspState.ACTIVE:
                 self.state = DspState.FAULT
                 self._outputs_safe()
                 self.fault_code = FaultCode.SENSOR_RANGE
                 self._faults.append(Fault(FaultCode.SENSOR_RANGE, x))
         elif self.state != DspState.FAULT:
-            self.flags &= ~Status.SENSOR_FAULT
-        flags = self.flags
+            self._flags &= ~_SENSOR_FAULT
+        flags = self._flags
         lost = until[InjectKind.LOSS] and self._active(InjectKind.LOSS)
         delayed = until[InjectKind.DELAY] and self._active(InjectKind.DELAY)
         if injected or lost or delayed or until[InjectKind.SILENCE]:
-            flags |= Status.INJECTED
-        frame = SensorFrame(self.seq, x, p1, p2, flags)
+            flags |= _INJECTED
+        frame = SensorFrame(self.seq, x, p1, p2, STATUS[flags])
         self.seq += 1
         if lost and self.rng.random() < self.magnitude[InjectKind.LOSS]:
             return
