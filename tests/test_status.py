@@ -95,3 +95,24 @@ def test_the_slot_hands_the_latest_snapshot_across_processes_and_refuses_what_do
         reader.close()
     finally:
         slot.close()
+
+
+def test_the_snapshot_in_two_halves_carries_the_drive_as_taken_and_the_rig_as_it_is(drive_and_rig):
+    drive, rig = drive_and_rig
+    snap = status.Snapshot(None)
+    t_drive = drive.t
+    snap.take_drive(drive)  # one cycle's housekeeping ...
+    drive.step(t_drive + 0.001, rig.read(), 0)  # ... the next cycle ...
+    numbers, text = snap.rig_values(rig)  # ... the rig's half
+    d = status.build((numbers, text))
+    assert numbers[list(status._DRIVE.num_names).index("_t")] == t_drive != drive.t
+    assert d["rig"]["frames"] == rig.stats["frames"] == 51 and d["state"] == "disabled"
+    snap.take_drive(drive)
+    assert snap.rig_values(rig)[1] is None  # nothing changed: no text part
+    drive.command(drive.t, make_command("enable"))
+    snap.take_drive(drive)  # the drive's key changed in its half: the rig's half sends the text
+    numbers, text = snap.rig_values(rig)
+    assert text is not None and status.build((numbers, text))["state"] == "enabled"
+    rig.stats["new_counter"] = 1  # the rig's shape changed: text again
+    snap.take_drive(drive)
+    assert status.build(snap.rig_values(rig))["rig"]["new_counter"] == 1

@@ -255,17 +255,23 @@ class LoopEnd:
             self.dropped_events += 1
 
     def status(self, snap: Any) -> None:
-        """Publish any picklable object as the status (tests; the loop publishes ``status_of``)."""
+        """Publish any picklable object as the status (tests; the loop publishes ``status_of_drive``
+        and ``status_of_rig``)."""
         if not self.slot.publish(snap, time.monotonic()):
             self.dropped_status += 1
 
-    def status_of(self, drive: Any, rig: Any) -> None:
-        """Publish the drive's and the rig's status snapshot (pneuservo.daemon.status.Snapshot)."""
+    def status_of_drive(self, drive: Any) -> None:
+        """The drive's half of the status snapshot (pneuservo.daemon.status.Snapshot), kept
+        for ``status_of_rig``, which publishes both."""
         if self._snapshot is None:
             from pneuservo.daemon.status import Snapshot
 
             self._snapshot = Snapshot(self.slot)
-        if not self._snapshot.publish(drive, rig, time.monotonic()):
+        self._snapshot.take_drive(drive)
+
+    def status_of_rig(self, rig: Any) -> None:
+        """Publish the snapshot: the drive's half taken last and the rig's now."""
+        if self._snapshot is not None and not self._snapshot.publish_rig(rig, time.monotonic()):
             self.dropped_status += 1
 
     def request_reload(self) -> None:

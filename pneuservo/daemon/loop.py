@@ -13,9 +13,10 @@ One cycle (Timer.wait wakes it on its absolute deadline):
     rig.write(u)         if the drive says active, else rig.safe()
     telemetry push       one record into the shared-memory ring
     commands             at most 4, answered at once (the service validated them)
-    housekeeping         10 Hz status snapshot (raw numbers into a fixed-size shared slot; the
-                         service builds the block and reads the percentiles from the shared
-                         LoopStats), the new faults and a reload request a cycle later,
+    housekeeping         10 Hz status snapshot (raw numbers into a fixed-size shared slot, the
+                         drive's in one cycle, the rig's in the next; the service builds the
+                         block and reads the percentiles from the shared LoopStats), the new
+                         faults and a reload request a cycle later again,
                          sd_notify, a controlled gc in idle time
     stats.record()       sleep, wake and write latency and the phases' times into fixed histograms;
                          the whole cycle's figure includes the record's own time (the
@@ -157,7 +158,7 @@ class Loop:
         gc_on = cfg_rt.enabled and cfg_rt.gc != "default"
         gc_budget = round(cfg_rt.gc_budget * 1e9) + getattr(timer.policy, "spin_ns", 0)
         status_every = max(1, round(STATUS_PERIOD / period_s))
-        faults_phase = 1 % status_every
+        rig_phase, faults_phase = 1 % status_every, 2 % status_every
         notify_every = max(1, round(NOTIFY_STATUS_PERIOD / period_s))
         wd_every = max(1, round(self.watchdog / period_s)) if self.watchdog else 0
         wd_overruns = 0
@@ -222,8 +223,10 @@ class Loop:
                     self.exit_code = 1
                     self.ipc.event("service_lost")
                     break
-                self.ipc.status_of(drive, rig)  # raw numbers in a fixed-size slot (pneuservo.daemon.status)
-            if n % status_every == faults_phase:  # the rest of the 10 Hz work a cycle later: no cycle pays for all
+                self.ipc.status_of_drive(drive)  # raw numbers for a fixed-size slot (pneuservo.daemon.status)
+            if n % status_every == rig_phase:  # the 10 Hz work spread over three cycles: no cycle pays for all
+                self.ipc.status_of_rig(rig)  # ... and the rig's, written with the drive's
+            if n % status_every == faults_phase:
                 if drive.fault_count != self.faults_sent:
                     self._send_faults()
                 if flags.reload:

@@ -1,8 +1,8 @@
 """The status block of `ctl status`: raw numbers from the loop, built into a dict by the service.
 
-At 10 Hz the loop takes a snapshot (``Snapshot.publish``, one cycle's housekeeping): the
-numbers the tables below name, read by one attrgetter each for the drive and the rig, and
-the rig's and the link's counters as they stand, packed by one precompiled struct into the
+At 10 Hz the loop takes a snapshot (``Snapshot``, the drive's half in one cycle's
+housekeeping, the rig's in the next): the numbers the tables below name, read by one
+attrgetter each for the drive and the rig, and the rig's and the link's counters as they stand, packed by one precompiled struct into the
 fixed-size numbers of a shared-memory ``Slot`` (no system call, no pickle, nothing for the
 service to wake up for). The names, messages and lists (TEXT fields) change only with the
 drive's state, law, mode, target, latched or active faults or the rig's state: the snapshot
@@ -162,32 +162,61 @@ class Snapshot:
     """The loop's side: at 10 Hz, the raw numbers (one attrgetter for the drive, one for the
     rig, the rig's and the link's counters as they are, all packed in one C call into the
     slot's fixed-size numbers), and the TEXT fields with the counters' names only when they
-    may have changed (pickled then, at a state change or a fault, never in steady state)."""
+    may have changed (pickled then, at a state change or a fault, never in steady state).
+
+    In two halves, one cycle's housekeeping each, so no cycle pays for the whole snapshot
+    (run cold once in 100 cycles, the whole cost ~30 us): ``take_drive`` reads the drive,
+    ``publish_rig`` the rig a cycle later and writes both. ``values`` and ``publish`` do
+    both at once."""
 
     def __init__(self, slot: "Slot") -> None:
         self.slot = slot
         self._key: tuple | None = None
         self._active: set = set()
-        self._shape: tuple[int, int] = (-1, -1)
+        self._rig_key: tuple = ()
         self._pack: struct.Struct | None = None
+        self._drive: tuple = ()  # the drive's numbers taken last
+        self._text: tuple | None = None  # the drive's text part taken last
+        self._changed = True  # ... differs from the one published last
+
+    def take_drive(self, drive: Any) -> None:
+        """The drive's half: its numbers now, its text part if one of its keys changed."""
+        self._drive = _DRIVE.numbers(drive)
+        key = _DRIVE_KEY(drive)
+        active = drive.supervisor.active
+        if key != self._key or active != self._active:
+            self._key, self._active = key, set(active)
+            self._text = _DRIVE.text(drive)
+            self._changed = True
+
+    def rig_values(self, rig: Any) -> tuple[tuple, tuple | None]:
+        """The rig's half, with the drive's taken last: (numbers, the text part or None when it
+        is unchanged)."""
+        counters, link = rig.stats, rig.link.stats
+        numbers = self._drive + _RIG.numbers(rig) + tuple(counters.values()) + tuple(link.values())
+        # counters are only ever added: a new one changes the length
+        rig_key = (rig.state, len(counters), len(link))
+        if not self._changed and rig_key == self._rig_key:
+            return numbers, None
+        self._rig_key, self._changed = rig_key, False
+        self._pack = struct.Struct(f"<{len(numbers)}d")
+        return numbers, (self._text, _RIG.text(rig), tuple(counters), tuple(link))
 
     def values(self, drive: Any, rig: Any) -> tuple[tuple, tuple | None]:
-        """(numbers, the text part or None when it is unchanged)."""
-        counters, link = rig.stats, rig.link.stats
-        numbers = _DRIVE.numbers(drive) + _RIG.numbers(rig) + tuple(counters.values()) + tuple(link.values())
-        key = _DRIVE_KEY(drive) + (rig.state,)
-        active = drive.supervisor.active
-        shape = (len(counters), len(link))  # counters are only ever added: a new one changes the length
-        if key == self._key and active == self._active and shape == self._shape:
-            return numbers, None
-        self._key, self._active, self._shape = key, set(active), shape
-        self._pack = struct.Struct(f"<{len(numbers)}d")
-        return numbers, (_DRIVE.text(drive), _RIG.text(rig), tuple(counters), tuple(link))
+        """Both halves at once."""
+        self.take_drive(drive)
+        return self.rig_values(rig)
+
+    def publish_rig(self, rig: Any, t: float) -> bool:
+        """Write the snapshot (the drive's half taken last, the rig's now, at monotonic time
+        ``t``); False if it does not fit."""
+        numbers, text = self.rig_values(rig)
+        return self.slot.publish_numbers(self._pack, numbers, text, t)
 
     def publish(self, drive: Any, rig: Any, t: float) -> bool:
-        """Write the snapshot taken at monotonic time ``t``; False if it does not fit."""
-        numbers, text = self.values(drive, rig)
-        return self.slot.publish_numbers(self._pack, numbers, text, t)
+        """Both halves at once, written at monotonic time ``t``; False if it does not fit."""
+        self.take_drive(drive)
+        return self.publish_rig(rig, t)
 
 
 def snapshot(drive: Any, rig: Any) -> tuple:
