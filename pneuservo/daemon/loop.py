@@ -165,6 +165,7 @@ class Loop:
         push = self.telemetry.push if self.telemetry is not None else None
         poll, reply = self.ipc.poll_commands, self.ipc.reply
         figures, enabled = self.figures.cycle, DriveState.ENABLED
+        inactive, rig_active = RigState.INACTIVE, RigState.ACTIVE  # locals: an Enum member is ~0.1 us through its class
         n = 0
         gc_due = False
         coded, state_code = None, 0.0  # the drive state whose telemetry code is state_code
@@ -182,13 +183,13 @@ class Loop:
                 sample = rig.sample
                 drive.fault(t, getattr(exc, "code", self.code_rig), str(exc), getattr(exc, "value", sample.age))
                 rig.safe()
-            if sample.fresh and rig.state == RigState.INACTIVE:
+            if sample.fresh and rig.state is inactive:
                 rig.activate()  # frames are back after a time-out; the drive decides when to drive
             c1 = clock()
             out = drive.step(t, sample, timer.overruns)
             c2 = clock()
             self.out = out
-            if out.active and rig.state == RigState.ACTIVE:
+            if out.active and rig.state is rig_active:
                 try:
                     rig.write(out.u)
                 except CommandError as exc:  # a non-finite u: the rig went safe itself
