@@ -78,6 +78,10 @@ class PressureFallback(Estimator):
         return bool(self.fallen)
 
     @property
+    def s(self) -> float:  # the pressure estimate's mass scale (kept once fallen)
+        return self.pressure.s
+
+    @property
     def reason(self) -> str:
         return REASONS.get(self.fallen, "")
 

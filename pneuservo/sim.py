@@ -105,6 +105,7 @@ def run(cfg: Config, scenario: Scenario) -> Run:
     model_x3 = est is not None and est.model_x3
     if hasattr(ctrl, "adapt_beta"):
         ctrl.adapt_beta = not model_x3
+        ctrl.mass_scale = est if hasattr(est, "s") else None
     valve = ValveSelector(vc.band(model_x3), Valve.A, vc.dwell) if scenario.plant == "nonlinear" else None
     holding = Holding(vc.hold_band, cfg.drive.dwell)
     pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)  # the HAL's conversion

@@ -149,6 +149,31 @@ def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
     assert ctrl.S3 != 0.0 and ctrl.beta == COEFFS.A / COEFFS.K1 and ctrl.d0 != 0.0 and ctrl.D > 0.0
 
 
+class _Scale:
+    def __init__(self, s: float) -> None:
+        self.s = s
+
+
+def test_beta_is_capped_at_the_gain_the_identified_mass_gives():
+    """Where the estimate measures the mass (s = m_model / m_true) beta^ stays at or below
+    beta_cap (A/K1) / s: a lighter rig (s = 2) caps it at 0.75 A/K1, a heavier one (s = 0.5) at
+    3 A/K1, inside the projection; without a scale the same run takes it to 3.4 A/K1."""
+    beta0 = COEFFS.A / COEFFS.K1
+    for s, cap in ((2.0, 0.75), (0.5, 3.0), (None, None)):
+        ctrl = mdsc(MDSCGains(gamma_beta=1e-3, beta_cap=1.5))
+        ctrl.mass_scale = None if s is None else _Scale(s)
+        ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+        peak = 0.0
+        for k in range(200):  # S3 against ubar: the gradient climbs (a relay's phase)
+            u = ctrl.update(k * DT, DT, 0.0, 0.0, 50.0 * (-1) ** k, Reference(0.0))
+            ctrl.applied(u)
+            peak = max(peak, ctrl.beta)
+        if cap is None:
+            assert peak > 3.2 * beta0
+        else:
+            assert peak == pytest.approx(cap * beta0, rel=1e-9)
+
+
 def test_signals_expose_the_estimates():
     ctrl = mdsc()
     closed_loop(ctrl, step(0.05), 0.3, Fw=FW)

@@ -157,6 +157,8 @@ class MDSCBatch(DSCBatch):
         self.D = np.zeros_like(self.C_A)
         self.origin = np.zeros_like(self.C_A)
         self.adapt_beta = True  # MDSC.adapt_beta, for every column
+        self.mass_scale = None  # MDSC.mass_scale: the batch estimator whose s caps beta^
+        self.beta_cap = stack(gains, "beta_cap")
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
@@ -173,6 +175,8 @@ class MDSCBatch(DSCBatch):
         dbeta = -self.gamma_beta * (self.ubar * S3 + self.eta_beta * (self.beta - self.beta0)) * dt
         self.beta = np.where((over * dbeta * self.ubar <= 0.0) & self.adapt_beta,
                              np.maximum(self.beta_lo, np.minimum(self.beta_hi, self.beta + dbeta)), self.beta)
+        if self.mass_scale is not None:  # MDSC.mass_scale: the cap from the identified mass
+            self.beta = np.minimum(self.beta, np.maximum(self.beta_lo, self.beta_cap * self.beta0 / self.mass_scale.s))
         th01, th02, th03 = self.th0
         d1 = self.g1 * (x1 * S3 - self.e1 * (self.th1 - th01)) * dt
         d2 = self.g2 * (x2 * S3 - self.e2 * (self.th2 - th02)) * dt

@@ -243,6 +243,8 @@ def run(cfg: Config, scenarios: Sequence[Scenario] | Scenario, params: Mapping[s
             est.fc = np.array([c.axis.coulomb / c.axis.cylinder.mass for c in cfgs])
             est.fs = np.array([c.axis.breakaway / c.axis.cylinder.mass for c in cfgs])
             est.v_st = np.array([c.axis.stribeck_velocity for c in cfgs])
+            if hasattr(ctrl, "mass_scale"):  # as sim.run: s caps beta^
+                ctrl.mass_scale = est
     valve = None
     if s0.plant == "nonlinear":  # sim.run's valve rule, per column
         model_x3 = est is not None and ests[0].model_x3

@@ -35,11 +35,16 @@ is at its limit, not because the model is wrong, and adapting on it only stores 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 from pneuservo.config.typed import Invalid, spec
 from pneuservo.control.base import OutputLimits, Reference
 from pneuservo.control.dsc import DSC, DSCGains
 from pneuservo.model import Coefficients
+
+
+class HasScale(Protocol):
+    s: float  # the estimator's m_model / m_true (pneuservo.estimator.PressureEstimator)
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,8 @@ class MDSCGains(DSCGains):
     gamma_beta: float = spec(2e-5, ge=0, le=1.0, doc="adaptation gain of beta^")
     eta_beta: float = spec(3e3, ge=0, le=1e8, doc="leakage of beta^ toward A/K1")
     beta_range: tuple[float, float] = spec((0.25, 4.0), gt=0, le=100, doc="projection of beta^, factors of A/K1")
+    beta_cap: float = spec(1.5, gt=0, le=100, doc="upper bound of beta^ as a factor of the identified A/K1, "
+                           "(A/K1)/s, where the estimate measures the mass scale s")
     gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
     eta_D: float = spec(2.5e-4, ge=0, le=1.0, doc="leakage of D^ toward 0")
     D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
@@ -126,6 +133,10 @@ class MDSC(DSC):
     Kalman filter) moves with u by the model's own gain, so ubar S3 says nothing about the
     plant's gain, and beta^ adapted on it climbs until the one-period S3 loop,
     (k3 + D^/eps) beta^/beta0 dt, passes 2 (docs/control.md section 5, the fallback).
+
+    ``mass_scale``, where the estimate measures the mass (the pressure-aided estimator's s =
+    m_model / m_true; the caller sets it), caps beta^ at beta_cap (A/K1) / s: the identified
+    A/K1, times the gain margin beta_cap (docs/control.md section 4.4).
     """
 
     kind = "mdsc"
@@ -137,6 +148,7 @@ class MDSC(DSC):
         self.th0 = (0.0, -self._C_A, -self._B_A)
         self.reset_estimates()
         self.adapt_beta = True
+        self.mass_scale: HasScale | None = None
         self.ubar = self.u_raw = self.sat = 0.0
         self._pending = False
         self._x = (0.0, 0.0, 0.0)
@@ -160,10 +172,12 @@ class MDSC(DSC):
         over = self.u_raw - u  # > 0 where the rig got less than the law asked, < 0 where more
         # beta^ (projected): frozen when its change would push u further past what is applied.
         dbeta = -g.gamma_beta * (self.ubar * S3 + g.eta_beta * (self.beta - self._beta0)) * dt
+        lo, hi = g.beta_range
         if self.adapt_beta and over * dbeta * self.ubar <= 0.0:
-            lo, hi = g.beta_range
             b = self.beta + dbeta
             self.beta = max(lo * self._beta0, min(hi * self._beta0, b))
+        if self.mass_scale is not None:  # the cap from the identified mass (control.md 4.4)
+            self.beta = min(self.beta, max(lo * self._beta0, g.beta_cap * self._beta0 / self.mass_scale.s))
         # th^, d0^ and D^ move ubar by -dth x, -dd0 and -dD sat(S3/eps); frozen if that winds up.
         (g1, g2, g3), (e1, e2, e3) = g.gamma_theta, g.eta_theta
         d1 = g1 * (x1 * S3 - e1 * (self.th1 - self.th0[0])) * dt

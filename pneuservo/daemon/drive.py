@@ -408,6 +408,7 @@ class Drive:
         for ctrl in self.controllers.values():
             if hasattr(ctrl, "adapt_beta"):
                 ctrl.adapt_beta = not model_x3
+                ctrl.mass_scale = self.estimator if hasattr(self.estimator, "s") else None
         self.valve.set_hysteresis(self.cfg.rig.valve.band(model_x3))
 
     def _cmd_move(self, t: float, name: str, args: dict) -> dict:
