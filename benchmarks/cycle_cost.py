@@ -4,6 +4,7 @@ A benchmark, not a test: it measures this machine (shared and noisy: p99s are pe
 
     python benchmarks/cycle_cost.py                  # 10 000 cycles per controller and path, profiles: ~3 min
     python benchmarks/cycle_cost.py --quick          # smoke run: 500 cycles, no profile
+    python benchmarks/cycle_cost.py --phase-cpu --no-profile --out /tmp/cc.json   # compute or preemption?
 
 For each controller (pid, dsc, mdsc, ffopid) and each path, the daemon's loop runs as a user
 runs it (benchmarks/daemon_runs.py: run_loop at SCHED_FIFO 50 on CPU 0, enabled, tracking a
@@ -49,12 +50,12 @@ PATHS = ("udp", "sim")
 PROFILED = "mdsc"
 
 
-def measure(cycles: int, paths: tuple[str, ...], log) -> dict[str, Any]:
-    res: dict[str, Any] = {"cycles": cycles, "paths": {}}
+def measure(cycles: int, paths: tuple[str, ...], log, phase_cpu: bool = False) -> dict[str, Any]:
+    res: dict[str, Any] = {"cycles": cycles, "paths": {}, "phase_cpu": phase_cpu}
     for path in paths:
         rows = res["paths"][path] = {}
         for kind in KINDS:
-            f = daemon_runs.run(path, cycles, controller=kind)
+            f = daemon_runs.run(path, cycles, controller=kind, phase_cpu=phase_cpu)
             rows[kind] = {"phases": f["phases"], "cycle": f["cycle"], "compute": f["compute"],
                           "write_latency": f["write"], "overruns": f["overruns"], "cycles": f["cycles"],
                           "missed": f["missed"], "cpu_per_s": round(f["cpu_per_s"], 4),
@@ -63,6 +64,11 @@ def measure(cycles: int, paths: tuple[str, ...], log) -> dict[str, Any]:
             log(f"{path} {kind}: cycle p50/p99 {f['cycle']['p50']:.0f}/{f['cycle']['p99']:.0f} us, housekeeping p99 "
                 f"{f['phases']['housekeeping']['p99']:.0f} us, read/control/write p99 {f['phases']['read']['p99']:.0f}/"
                 f"{f['phases']['control']['p99']:.0f}/{f['phases']['write']['p99']:.0f} us")
+            if phase_cpu:  # the same phases in thread CPU time: a wall p99 far above it is not compute
+                rows[kind]["phases_cpu"], rows[kind]["cycle_cpu"] = f["phases_cpu"], f["cycle_cpu"]
+                log(f"  thread CPU p99 (wall p99), us: " + ", ".join(
+                    f"{k} {f['phases_cpu'][k]['p99']:.0f} ({f['phases'][k]['p99']:.0f})" for k in f["phases"])
+                    + f", cycle {f['cycle_cpu']['p99']:.0f} ({f['cycle']['p99']:.0f})")
     bus = res["paths"].get("udp") or next(iter(res["paths"].values()))
     worst = max(bus, key=lambda k: bus[k]["cycle"]["p99"])
     res["bus_path"] = "udp" if "udp" in res["paths"] else next(iter(res["paths"]))
@@ -146,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-profile", action="store_true", help="skip the py-spy profiles")
     ap.add_argument("--profile-cycles", type=int, default=10_000, help="cycles of the loop profiled per path")
     ap.add_argument("--quick", action="store_true", help="smoke run: 500 cycles, no profile")
+    ap.add_argument("--phase-cpu", action="store_true",
+                    help="run with realtime.phase_cpu: each phase's thread CPU time beside its wall time")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     meta = provenance("benchmarks/cycle_cost.py", argv)
@@ -155,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--cycles must be >= 100")
     paths = ("sim",) if args.no_udp else PATHS
     log = lambda s: print(s, file=sys.stderr, flush=True)
-    res = measure(args.cycles, paths, log)
+    res = measure(args.cycles, paths, log, args.phase_cpu)
     if not args.no_profile:
         res["profile"] = {p: profile(p, args.profile_cycles) for p in paths}
     res = {**finish(meta), **res}
