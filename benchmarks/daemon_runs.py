@@ -94,26 +94,30 @@ def _child_argv(out: Path, d: str, cycles: int, spin_us: float, controller: str 
 
 
 def run(path: str, cycles: int, spin_us: float = SPIN_US, controller: str | None = None,
-        profile: Path | None = None, phase_cpu: bool = False, dsp_cpu: int = DSP_CPU) -> dict[str, Any]:
+        profile: Path | None = None, phase_cpu: bool = False, dsp_cpu: int = DSP_CPU,
+        sets: tuple[str, ...] = ()) -> dict[str, Any]:
     """One run of the loop on ``path`` ('sim' or 'udp'): its figures (see ``figures``).
     ``profile``: run it under py-spy (1 kHz sampling, raw stacks written there); ``phase_cpu``:
     with realtime.phase_cpu, so the figures also hold each phase's thread CPU time; ``dsp_cpu``:
-    the CPU sim-plant is pinned to (LOOP_CPU only to measure what sharing costs). A run that
+    the CPU sim-plant is pinned to (LOOP_CPU only to measure what sharing costs); ``sets``: more
+    config overrides (KEY=VALUE, as `pneuservo run --set`), for an A/B of a setting. A run that
     fails to start (on a busy machine the service may not report in time) is tried once more."""
     try:
-        return _run(path, cycles, spin_us, controller, profile, phase_cpu, dsp_cpu)
+        return _run(path, cycles, spin_us, controller, profile, phase_cpu, dsp_cpu, sets)
     except RuntimeError as exc:
         print(f"daemon_runs: {path} run failed, trying once more: {str(exc)[-300:]}", file=sys.stderr, flush=True)
-        f = _run(path, cycles, spin_us, controller, profile, phase_cpu, dsp_cpu)
+        f = _run(path, cycles, spin_us, controller, profile, phase_cpu, dsp_cpu, sets)
         f["retried"] = True
         return f
 
 
 def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile: Path | None,
-         phase_cpu: bool = False, dsp_cpu: int = DSP_CPU) -> dict[str, Any]:
+         phase_cpu: bool = False, dsp_cpu: int = DSP_CPU, sets: tuple[str, ...] = ()) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "summary.json"
         argv = _child_argv(out, d, cycles, spin_us, controller, phase_cpu)
+        for s in sets:
+            argv += ["--set", s]
         if profile is not None:
             argv = [PY_SPY or "py-spy", "record", "--format", "raw", "-o", str(profile), "-r", "1000",
                     "--nonblocking", "--"] + argv

@@ -11,7 +11,7 @@ benchmarks/daemon_runs.py (the loop as a user runs it: run_loop at SCHED_FIFO on
 enabled, tracking a sine), with PYTHONPATH naming the tree whose loop runs (sim-plant is
 this tree's in both). The figures are Loop.run's LoopStats of each run; per (path,
 controller) the table gives the median over repeats of each run's p50 and p99 of the whole
-cycle and of each phase, base and new, and their ratio new / base. Results: stdout and
+cycle, of each phase and of the wake and deadline-to-write latencies, base and new, and their ratio new / base. Results: stdout and
 --out (default: none).
 """
 
@@ -33,10 +33,13 @@ sys.path.insert(0, str(HERE))
 import daemon_runs
 from rt_env import finish, provenance
 
-FIGURES = ("cycle", "read", "control", "write", "telemetry", "commands", "housekeeping")
+LATENCIES = {"wake_latency": "wake", "write_latency": "write"}  # Loop.run's, from the deadline
+FIGURES = ("cycle", "read", "control", "write", "telemetry", "commands", "housekeeping", *LATENCIES)
 
 
 def _figure(f: dict[str, Any], name: str, q: str) -> float:
+    if name in LATENCIES:
+        return f[LATENCIES[name]][q]
     return f["cycle"][q] if name == "cycle" else f["phases"][name][q]
 
 

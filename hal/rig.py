@@ -21,6 +21,13 @@ rig sends its DspConfig again. A sensor frame older than ``sensor_timeout`` whil
 makes ``read`` send the safe command, drop to INACTIVE and raise RigError (the DSP's own
 watchdog covers the other direction). Heartbeats go out every ``status_period`` from ``read``.
 
+``prefetch()`` takes what has arrived so far, ahead of ``read``: the loop calls it while it
+spins before its deadline, so the frame that waited is decoded, checked and calibrated
+before the deadline, and ``read`` only polls for anything newer (the sample is still the
+newest frame at the read, its ``t`` when it was taken). Only on a link whose frames arrive
+by themselves (``can_prefetch``: one with a file descriptor); on the in-process backend the
+poll steps the emulated DSP, so there it would sample early, and ``prefetch`` is not offered.
+
 Bus trouble is counted, and judged here (``rig.e2e.fault_time``, T): bus errors (failed
 receives or sends) in every read for T raise BusFault(209 BUS_ERROR); frames refused by the
 E2E checks while sensor frames go missing, for T, or a sensor time-out while frames were
@@ -80,8 +87,8 @@ class Sample:
     t: float = math.nan  # receive time of the frame [s, rig clock]
     age: float = math.inf  # now - t [s]
     lost: int = 0  # frames lost (sequence gaps) since the previous read
-    frames: int = 0  # sensor frames received by this read (the newest is the sample)
-    fresh: bool = False  # a new frame arrived in this read
+    frames: int = 0  # sensor frames received since the previous read, prefetched ones too (the newest is the sample)
+    fresh: bool = False  # a new frame arrived since the previous read
     valid: bool = False  # x inside its configured range
     pressure_valid: bool = False  # p1 and p2 inside theirs (else the drive estimates from x only)
 
@@ -113,6 +120,8 @@ class Rig(Closeable):
         self._t_frame = self.clock()  # no frame yet: the age counts from construction
         self._t_heartbeat = -math.inf
         self._t_start = self._t_frame
+        self._frames = 0  # sensor frames taken since the last read (prefetch and read)
+        self.can_prefetch = link.fileno() is not None  # frames arrive by themselves: see prefetch()
         self._lost_pending = 0
         self._last_seq = -1
         self._last_rebooted = False
@@ -187,17 +196,20 @@ class Rig(Closeable):
 
     # -- the cycle ---------------------------------------------------------------------
 
-    def read(self) -> Sample:
-        """Poll the link once: the newest sensor frame, checked and calibrated, in ``sample``."""
-        self._require_open()
-        s = self.sample
-        frames = 0
+    def prefetch(self) -> None:
+        """Take what has arrived so far into ``sample`` (see the module docstring); ``read``
+        completes the cycle's reading."""
+        if not self._closed:
+            self._receive()
+
+    def _receive(self) -> float:
+        """Poll the link once; the newest sensor frame taken into ``sample``. Returns the clock."""
         frame: SensorFrame | None = None
         for msg in self.link.poll():
             if type(msg) is SensorFrame:
                 self._count_gap(msg)
                 frame = msg
-                frames += 1
+                self._frames += 1
             elif type(msg) is DspStatus:
                 self.dsp_status = msg
             elif type(msg) is Heartbeat:
@@ -206,11 +218,20 @@ class Rig(Closeable):
                 self.faults.append(msg)
                 self.stats["faults"] += 1
         now = self.clock()
-        s.frames = frames
-        s.fresh = frame is not None
         if frame is not None:
             self._t_frame = now
             self._take(frame, now)
+        return now
+
+    def read(self) -> Sample:
+        """Poll the link once: the newest sensor frame, checked and calibrated, in ``sample``."""
+        self._require_open()
+        s = self.sample
+        now = self._receive()
+        frames = self._frames
+        self._frames = 0
+        s.frames = frames
+        s.fresh = frames > 0
         if self._resend_config:
             self._resend_config = False
             self.link.send(DspConfig(self.cfg.watchdog_timeout, self.valve.safe))

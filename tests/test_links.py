@@ -267,3 +267,59 @@ def test_udp_multicast_pair_ignores_own_echoes(kernel_filter: bool) -> None:
     for side in ("pc", "dsp"):
         assert out[side]["echo"] == echoes and out[side]["unknown_id"] == foreign, out[side]
         assert out[side]["malformed"] == 3 and out[side]["lost"] == 0  # the datagrams that are not python-can's
+
+
+RIG_PREFETCH = """
+import json, select, time
+from hal.config import CanConfig
+from hal.drivers.can_link import CanLink
+from hal.messages import SensorFrame
+from hal.rig import Rig
+from pneuservo.config.loader import load
+from pneuservo.cli.busargs import apply_bus_arguments
+import argparse
+cfg = apply_bus_arguments(load(), argparse.Namespace(interface="udp_multicast", channel="{group}", bitrate=None,
+                                                     serial=None))
+out = {{}}
+for prefetch in (False, True):
+    with Rig(CanLink(cfg.rig.can, "pc", cfg.rig.e2e), cfg.rig) as rig, CanLink(cfg.rig.can, "dsp", cfg.rig.e2e) as dsp:
+        got = []
+        for cycle in range(6):
+            for seq in range(4 * cycle, 4 * cycle + 3):  # three frames a cycle, one lost on the way in cycle 2
+                if seq != 9:
+                    dsp.send(SensorFrame(seq, 1e-3 * seq, 2e5, 3e5))
+            time.sleep(0.003)
+            if prefetch:
+                rig.prefetch()  # the frames that waited, taken before the "deadline"
+                t_taken, seq_taken = rig.sample.t, rig.sample.seq
+            last = 4 * cycle + 3
+            dsp.send(SensorFrame(last, 1e-3 * last, 2e5, 3e5))  # with prefetch: arrives after it
+            select.select([rig.link.fileno()], [], [], 1.0)
+            time.sleep(0.002)
+            s = rig.read()
+            got.append([s.seq, round(s.x, 6), s.frames, s.fresh, s.lost] + ([seq_taken, s.t > t_taken] if prefetch else []))
+        s = rig.read()  # nothing new
+        got.append([s.seq, s.frames, s.fresh])
+        out[str(prefetch)] = {{"got": got, "can_prefetch": rig.can_prefetch}}
+print(json.dumps(out))
+"""
+
+
+def test_rig_prefetch_takes_the_waiting_frames_and_read_still_gives_the_newest() -> None:
+    """Rig.prefetch (the loop's spin) takes what waited; read then takes any newer frame: the
+    sample, the frame count and the losses are what read alone gives."""
+    from hal.bench.netns import NetNs
+
+    with NetNs() as ns:
+        res = ns.run([sys.executable, "-c", RIG_PREFETCH.format(group=ns.group)], capture_output=True, text=True,
+                     timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    plain, pre = out["False"], out["True"]
+    assert plain["can_prefetch"] and pre["can_prefetch"]
+    assert [g[:5] for g in pre["got"][:-1]] == plain["got"][:-1]  # the same readings as read alone
+    # the prefetch took the newest that waited; read the one that came after it, later
+    assert all(g[5] == 4 * cycle + 2 and g[6] for cycle, g in enumerate(pre["got"][:-1])), pre["got"]
+    for cycle, g in enumerate(plain["got"][:-1]):
+        assert g[0] == 4 * cycle + 3 and g[2] == (3 if cycle == 2 else 4) and g[3] and g[4] == (cycle == 2), g
+    assert pre["got"][-1][1:] == plain["got"][-1][1:] == [0, False]

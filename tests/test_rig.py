@@ -212,3 +212,8 @@ def test_the_registry_opens_the_in_process_backend_by_default(cfg):
             assert rig.read().fresh
     with pytest.raises(ValueError, match="PC's end"):
         InprocLink.from_config(cfg.rig, role="dsp")
+
+
+def test_the_in_process_rig_offers_no_prefetch(rig):
+    """Its poll steps the emulated DSP: taken early, the sample would be older than the read."""
+    assert not rig.can_prefetch

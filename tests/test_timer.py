@@ -114,6 +114,25 @@ def test_real_policy_spin_reaches_the_deadline():
     assert timer.deadline - timer.t0 == timer.cycle * MS
 
 
+def test_real_policy_idle_work_runs_in_the_spin_s_first_half_only():
+    """The rig's prefetch hook: called again while at least half the spin is left, not after;
+    the wake still comes at the deadline, not before it."""
+    spin = 4e-4
+    calls: list[int] = []
+    policy = RealTime(spin=spin, idle=lambda: calls.append(time.monotonic_ns()))
+    timer = Timer(0.002, policy)
+    seen = 0
+    for _ in range(30):
+        calls.clear()
+        timer.wait()
+        assert timer.wake >= timer.deadline
+        # each call but the last was followed by a clock read that was still before the stop
+        assert all(c < timer.deadline - policy.idle_stop_ns for c in calls[:-1]), (timer.deadline, calls)
+        seen += bool(calls)
+    assert policy.idle_stop_ns == round(spin * 1e9) // 2  # the default share, half the spin
+    assert seen >= 10  # a cycle whose sleep came back late has no time for it (host stalls)
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError):
         Timer(0.0, Simulated())

@@ -394,7 +394,9 @@ def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = Tru
         service_end.close()  # the child has its own copies: EOF now means the other side is gone
         socket_path = loop_end.wait_service(SERVICE_START)
         measures = rt.apply(cfg.realtime)
-        policy = RealTime(cfg.realtime.spin if cfg.realtime.enabled else 0.0) if realtime else Simulated()
+        share = cfg.realtime.prefetch if rig.can_prefetch else 0.0  # the frame taken before the deadline
+        policy = (RealTime(cfg.realtime.spin if cfg.realtime.enabled else 0.0, rig.prefetch if share else None, share)
+                  if realtime else Simulated())
         timer = Timer(dt, policy)
         loop = Loop(cfg, rig, drive, loop_end, timer, flags, duration)
         loop.pending = pending

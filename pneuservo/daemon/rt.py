@@ -53,6 +53,8 @@ class RealtimeConfig:
     timer_slack: float = spec(1e-6, ge=0, le=0.05, unit="s", doc="prctl PR_SET_TIMERSLACK; 0 = leave")
     switch_interval: float = spec(2e-4, gt=0, le=0.1, unit="s", doc="sys.setswitchinterval")
     spin: float = spec(2e-4, ge=0, le=0.01, unit="s", doc="busy-wait this long before each deadline")
+    prefetch: float = spec(0.5, ge=0, le=1, doc="the share of the spin, from its start, in which the rig takes "
+                           "the frames that arrive (Rig.prefetch; links with a file descriptor only); 0: off")
     cpu_dma_latency: int = spec(0, ge=-1, le=10_000_000, unit="us",
                                 doc="hold /dev/cpu_dma_latency at this while running (-1: leave)")
     gc: Literal["freeze", "disable", "default"] = "freeze"

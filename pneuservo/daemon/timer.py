@@ -18,6 +18,9 @@ Sleep policies, separate from the timer so the loop code is the same in tests:
 - ``RealTime(spin)``: sleep until ``deadline - spin`` (time.sleep, which is clock_nanosleep
   on CLOCK_MONOTONIC in CPython >= 3.11), then busy-wait on time.monotonic_ns() to the
   deadline: the sleep's wake-up latency (timer slack, scheduler) is absorbed by the spin.
+  With ``idle`` (the rig's prefetch), the first ``idle_share`` of the spin calls it again and
+  again instead of only reading the clock: what arrives then is taken before the deadline.
+  It stops the rest of the spin before the deadline, so that a slow call is not a late wake.
 - ``Simulated()``: no waiting at all; time is a counter that jumps to each deadline, so
   1000 cycles take milliseconds. ``advance(ns)`` lets a test spend simulated work time.
 """
@@ -25,15 +28,20 @@ Sleep policies, separate from the timer so the loop code is the same in tests:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 
 class RealTime:
     """Sleep to deadline - spin on CLOCK_MONOTONIC, then spin to the deadline."""
 
-    def __init__(self, spin: float = 2e-4) -> None:
+    def __init__(self, spin: float = 2e-4, idle: Callable[[], object] | None = None, idle_share: float = 0.5) -> None:
         if not spin >= 0:
             raise ValueError(f"spin must be >= 0 s, got {spin}")
+        if not 0 <= idle_share <= 1:
+            raise ValueError(f"idle_share must be in [0, 1], got {idle_share}")
         self.spin_ns = round(spin * 1e9)
+        self.idle = idle
+        self.idle_stop_ns = self.spin_ns - round(idle_share * self.spin_ns)  # idle work ends this long before the deadline
         self.now = time.monotonic_ns
         self.slept = -1  # the last sleep's return latency [ns]; -1: no time was left to sleep
 
@@ -49,6 +57,12 @@ class RealTime:
         else:
             t = now()
             self.slept = -1
+        idle = self.idle
+        if idle is not None:
+            stop = deadline - self.idle_stop_ns
+            while t < stop:
+                idle()
+                t = now()
         while t < deadline:
             t = now()
         return t
