@@ -149,6 +149,22 @@ def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
     assert ctrl.S3 != 0.0 and ctrl.beta == COEFFS.A / COEFFS.K1 and ctrl.d0 != 0.0 and ctrl.D > 0.0
 
 
+def test_the_bias_integrates_past_the_valve_band_at_rest_and_freezes_on_the_move():
+    """The valve's band applies u = 0 while the wish is inside it: at rest (the reference
+    still) d0^ goes on integrating S3, so that the wish can leave the band (frozen, a piston
+    stuck 0.235 mm off stayed there); on the move the freeze is kept. beta^ stays frozen."""
+    g = MDSCGains(gamma_beta=1e-6)
+    for v, adapts in ((0.0, True), (0.01, False)):
+        ctrl = mdsc(g)
+        ctrl.reset(0.0, 0.0, 0.0, Reference(0.0, v))
+        beta0 = ctrl.beta
+        for k in range(20):
+            u = ctrl.update(k * DT, DT, -2e-4, 0.0, 0.0, Reference(0.0, v))
+            assert u > 0.0  # the law wishes to extend
+            ctrl.applied(0.0)  # the valve, on the retract side, holds 0 gauge
+        assert (ctrl.d0 < 0.0) is adapts and ctrl.beta == beta0
+
+
 class _Scale:
     def __init__(self, s: float) -> None:
         self.s = s

@@ -182,7 +182,7 @@ class MDSCBatch(DSCBatch):
         d2 = self.g2 * (x2 * S3 - self.e2 * (self.th2 - th02)) * dt
         d3 = self.g3 * (x3 * S3 - self.e3 * (self.th3 - th03)) * dt
         dd0 = self.gamma_0 * (S3 - self.eta_0 * (self.d0 - self.d00)) * dt
-        ok = over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3 + dd0) <= 0.0
+        ok = ((u == 0.0) & self._rest) | (over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3 + dd0) <= 0.0)
         self.th1 = np.where(ok, self.th1 + d1, self.th1)
         self.th2 = np.where(ok, self.th2 + d2, self.th2)
         self.th3 = np.where(ok, self.th3 + d3, self.th3)
@@ -199,7 +199,7 @@ class MDSCBatch(DSCBatch):
         if self._pending:
             self.applied(self.u)
         u = super().update(x1, x2, x3, xr, vr)
-        self._x, self._pending = (x1, x2, x3), True
+        self._x, self._pending, self._rest = (x1, x2, x3), True, vr == 0.0
         return u
 
     def applied(self, u: Array) -> None:

@@ -24,7 +24,9 @@ The estimates are integrated by forward Euler over the period dt, after u is com
 caller reports it with ``applied(u)`` (the valve may hold it at 0 on its current side,
 control.md section 1); without that report the next update() adapts on the saturated u.
 Where the applied u falls short of the wished one the estimates that would wind up are
-frozen: beta^ stops when its change would push u = beta^ ubar
+frozen (except th^ and d0^ with the reference at rest and u applied at 0: the valve's band is a
+dead zone that the integral must be able to leave, docs/control.md 4.2): beta^ stops when its
+change would push u = beta^ ubar
 further past the limit, and th^ and D^ stop while u is saturated and
 their change would make ubar push further past it: S3 then grows because the actuator
 is at its limit, not because the model is wrong, and adapting on it only stores error
@@ -150,7 +152,7 @@ class MDSC(DSC):
         self.adapt_beta = True
         self.mass_scale: HasScale | None = None
         self.ubar = self.u_raw = self.sat = 0.0
-        self._pending = False
+        self._pending = self._rest = False
         self._x = (0.0, 0.0, 0.0)
         self._dt = 0.0
 
@@ -184,7 +186,7 @@ class MDSC(DSC):
         d2 = g2 * (x2 * S3 - e2 * (self.th2 - self.th0[1])) * dt
         d3 = g3 * (x3 * S3 - e3 * (self.th3 - self.th0[2])) * dt
         dd0 = g.gamma_0 * (S3 - g.eta_0 * (self.d0 - g.d00)) * dt
-        if over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3 + dd0) <= 0.0:
+        if (u == 0.0 and self._rest) or over * self.beta * -(d1 * x1 + d2 * x2 + d3 * x3 + dd0) <= 0.0:
             self.th1 += d1
             self.th2 += d2
             self.th3 += d3
@@ -213,6 +215,7 @@ class MDSC(DSC):
             self.applied(self.u)
         u = super().update(t, dt, x1, x2, x3, ref)
         self._x, self._dt, self._pending = (x1, x2, x3), dt, True
+        self._rest = ref.v == 0.0
         return u
 
     def applied(self, u: float) -> None:
