@@ -5,11 +5,14 @@ loop owns its process. On udp_multicast, where each frame is one datagram on the
 socket, the link reads that socket itself once ``select.poll`` says a datagram waits and
 unpacks it with python-can's own ``unpack_message``: python-can's recv around it (select
 again, recvmsg with a kernel timestamp nobody here reads, the receive wrapper's time and
-filter and log calls) cost as much again (22 against 11 us, benchmarks/hal_cost.py). Sends
-go through ``bus.send`` with one reused can.Message per ID (python-can packs it in the call):
-no Message is built per frame; a CAN log (rig.can.log_file) gets a message of its own. Only the other side's IDs are received: by the bus's own filters where
-the driver filters in the kernel or the adapter (socketcan, ...), on udp_multicast by a BPF
-socket filter (hal.drivers.udp_filter: every bus there hears its own frames), here otherwise.
+filter and log calls) cost half as much again (warm 7.3 against 4.7 us a datagram,
+benchmarks/hal_cost.py). Sends go through ``bus.send`` with one reused can.Message per ID
+(python-can packs it in the call): no Message is built per frame; a CAN log
+(rig.can.log_file) gets a message of its own.
+
+Only the other side's IDs are received: by the bus's own filters where the driver filters in
+the kernel or the adapter (socketcan, ...), on udp_multicast by a BPF socket filter
+(hal.drivers.udp_filter: every bus there hears its own frames), here otherwise.
 python-can's software filtering is not used: its ``recv(0)`` returns None on a frame it
 filtered out even when more frames wait behind it, so each own frame would end a poll early.
 Own frames heard back (where no kernel filter drops them) are counted as ``echo``, any other
