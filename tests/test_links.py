@@ -323,3 +323,48 @@ def test_rig_prefetch_takes_the_waiting_frames_and_read_still_gives_the_newest()
     for cycle, g in enumerate(plain["got"][:-1]):
         assert g[0] == 4 * cycle + 3 and g[2] == (3 if cycle == 2 else 4) and g[3] and g[4] == (cycle == 2), g
     assert pre["got"][-1][1:] == plain["got"][-1][1:] == [0, False]
+
+
+UDP_BOMB = """
+import json, socket, time, tracemalloc
+import msgpack
+from hal.config import CanConfig
+from hal.drivers.can_link import CanLink
+from hal.messages import SensorFrame
+cfg = CanConfig(interface="udp_multicast", channel="{group}", node_id=1)
+with CanLink(cfg, "pc") as pc, CanLink(cfg, "dsp") as dsp:
+    arb = min(pc._rx_ids)
+    frame = {{"timestamp": 0.0, "arbitration_id": arb, "is_extended_id": False, "is_remote_frame": False,
+             "is_error_frame": False, "channel": None, "dlc": 32, "data": bytes(32), "is_fd": True,
+             "bitrate_switch": True, "error_state_indicator": False}}
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    # python-can's layout with a wrong type in it: data as a length (Message would build that many
+    # zero bytes), as text, as a list of ints; a map that is not one
+    for bad in ({{**frame, "data": 64 << 20}}, {{**frame, "data": "x" * 32}}, {{**frame, "data": list(range(32))}},
+                [1, 2, 3], {{**frame, "nonsense": 1}}):
+        udp.sendto(msgpack.packb(bad, use_bin_type=True), ("{group}", 43113))
+    dsp.send(SensorFrame(7, 0.1, 2e5, 3e5))
+    time.sleep(0.1)
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    got = pc.poll()
+    dt = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    print(json.dumps({{"seqs": [m.seq for m in got], "peak": peak, "ms": dt * 1e3, "stats": pc.stats}}))
+"""
+
+
+def test_a_datagram_of_the_wrong_shape_costs_no_memory_and_is_malformed() -> None:
+    """A 200-byte datagram in python-can's layout whose data is a number once made the link
+    build that many zero bytes (can.Message(data=n) is bytearray(n)): 64 MiB here, a stall of
+    the loop and, under mlockall, locked memory. Every field of a wrong type is malformed."""
+    from hal.bench.netns import NetNs
+
+    with NetNs() as ns:
+        res = ns.run([sys.executable, "-c", UDP_BOMB.format(group=ns.group)], capture_output=True, text=True,
+                     timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["seqs"] == [7], out
+    assert out["stats"]["malformed"] == 5 and out["stats"]["crc"] == 0, out["stats"]
+    assert out["peak"] < 1 << 20, out  # bytes: nothing near the 64 MiB asked for

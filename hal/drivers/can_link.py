@@ -3,9 +3,9 @@
 Reads with ``bus.recv(timeout=0)`` from the caller's loop, no Notifier thread, so the 1 kHz
 loop owns its process. On udp_multicast, where each frame is one datagram on the bus's own
 socket, the link reads that socket itself once ``select.poll`` says a datagram waits and
-unpacks it with python-can's own ``unpack_message``: python-can's recv around it (select
-again, recvmsg with a kernel timestamp nobody here reads, the receive wrapper's time and
-filter and log calls) cost half as much again (warm 7.3 against 4.7 us a datagram,
+unpacks it as python-can's own ``unpack_message`` does, its data checked to be bytes first
+(_recv_datagram): python-can's recv around it (select again, recvmsg with a kernel timestamp
+nobody here reads, the receive wrapper's time and filter and log calls) cost half as much again (warm 7.3 against 4.7 us a datagram,
 benchmarks/hal_cost.py). Sends go through ``bus.send`` with one reused can.Message per ID
 (python-can packs it in the call): no Message is built per frame; a CAN log
 (rig.can.log_file) gets a message of its own.
@@ -31,7 +31,7 @@ import socket
 import time
 
 import can
-from can.interfaces.udp_multicast.utils import unpack_message
+import msgpack
 
 from hal.config import CanConfig, E2EConfig, RigConfig
 from hal.link import SKIP, Link, Malformed, Role, codec_options
@@ -139,8 +139,14 @@ class CanLink(Link):
             data = self._sock.recv(self._max_datagram, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return None
+        # python-can's unpack_message, with the one check it lacks: Message(data=n) for a number n
+        # is bytearray(n), so a 200-byte datagram could make us allocate (and, mlocked, lock)
+        # gigabytes in the cycle; pack_message only ever sends the data as msgpack bin (bytes).
         try:
-            msg = unpack_message(data, check=True)
+            fields = msgpack.unpackb(data, raw=False)
+            if type(fields) is not dict or type(fields.get("data")) is not bytes:
+                raise TypeError("not python-can's frame: data must be msgpack bin")
+            msg = can.Message(check=True, **fields)
         except Exception as exc:  # noqa: BLE001 - python-can's own recv wraps any of them alike
             raise Malformed(f"{self.channel}: could not unpack received message: {type(exc).__name__}") from exc
         if self._logger is not None:
