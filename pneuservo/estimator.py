@@ -421,8 +421,13 @@ class PressureEstimator(SteadyKalman):
         self._fresh = True
         self.innovation = 0.0
         self.gate.count = 0
-        # The scale restarts at the axis model's mass: a first move relearns it within a few
-        # periods (docs/control.md section 5); z is the states' sensitivity to it.
+        self.reset_scale()
+
+    def reset_scale(self) -> None:
+        """The scale back to the axis model's mass with its prior (at reset, and `ctl
+        reset-estimates`: a shove by a force the model does not know teaches a wrong s, which
+        rest does not unlearn): a first move relearns it within a few periods (docs/control.md
+        section 5); z is the states' sensitivity to it."""
         self.s, self.P_s = 1.0, (self.params.s_prior**2 if self.params.q_s > 0 else 0.0)
         self.z1 = self.z2 = self.zb = 0.0
 

@@ -81,6 +81,9 @@ class PressureFallback(Estimator):
     def s(self) -> float:  # the pressure estimate's mass scale (kept once fallen)
         return self.pressure.s
 
+    def reset_scale(self) -> None:
+        self.pressure.reset_scale()
+
     @property
     def reason(self) -> str:
         return REASONS.get(self.fallen, "")

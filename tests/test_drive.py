@@ -614,3 +614,23 @@ def test_position_only_mdsc_keeps_control_with_the_bus_extra_period_of_delay(ben
         out = b.run(5000, until=lambda o: o.motion_done or o.state is not S.ENABLED)
         assert out.state is S.ENABLED and out.motion_done and abs(b.rig.sample.x - target) <= 0.002
     assert b.codes() == [F.PRESSURE_FALLBACK] and d.controller.beta == d.controller._beta0
+
+
+def test_reset_estimates_restarts_the_mass_scale_an_external_shove_taught_and_status_shows_it(bench):
+    """An external force the model does not know (a shove against the stop) teaches the
+    pressure estimate a wrong mass scale s, kept at rest (it learns only in motion): `ctl
+    reset-estimates` restarts it at the model's mass, and the status shows it beside beta^."""
+    b = bench().enabled()
+    st = b.drive.status()
+    assert st["s"] == pytest.approx(1.0, abs=0.1), st["s"]
+    b.inject(InjectKind.STEP, 300.0, 0.5)  # 300 N for 0.5 s: the piston pushed 38 mm off, then back
+    b.run(1500)
+    st = b.drive.status()
+    assert abs(st["s"] - 1.0) > 0.15, st["s"]  # learnt from the shove (1.29), and kept at rest
+    assert st["s"] == b.drive.estimator.s
+    b.cmd("reset-estimates")
+    assert b.drive.status()["s"] == 1.0 and b.drive.estimator.pressure.P_s == b.cfg.estimator.pressure.s_prior ** 2
+    b.run(200)
+    assert b.drive.state is S.ENABLED and b.drive.faults == []
+    b.cmd("controller", kind="dsc")
+    assert b.drive.status()["s"] == b.drive.estimator.s  # the estimator's, whichever law runs

@@ -103,7 +103,7 @@ COMMANDS: dict[str, CommandSpec] = {
     "disable": CommandSpec(NoArgs, "disable the drive (safe output)"),
     "quick-stop": CommandSpec(NoArgs, "jerk-limited stop at the configured deceleration, then disable"),
     "reset-fault": CommandSpec(NoArgs, "clear a latched fault (back to disabled; MDSC's estimates to nominal)"),
-    "reset-estimates": CommandSpec(NoArgs, "MDSC's adaptive estimates th^, d0^, beta^, D^ back to nominal"),
+    "reset-estimates": CommandSpec(NoArgs, "MDSC's adaptive estimates th^, d0^, beta^, D^ and the estimator's mass scale s back to nominal"),
     "faults": CommandSpec(NoArgs, "the fault history"),
     "move": CommandSpec(MoveArgs, "move to an absolute position [m], done inside tolerance for dwell"),
     "trajectory": CommandSpec(TrajectoryArgs, "start a trajectory relative to the current position"),

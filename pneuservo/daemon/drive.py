@@ -399,6 +399,14 @@ class Drive:
             reset = getattr(ctrl, "reset_estimates", None)
             if reset is not None:
                 reset()
+        reset_scale = getattr(self.estimator, "reset_scale", None)
+        if reset_scale is not None:  # the mass scale s, which beta^'s cap follows (mdsc.py)
+            reset_scale()
+
+    @property
+    def mass_scale(self) -> float:
+        """The pressure estimate's s = m_model/m_true (NaN for an estimator without one): status."""
+        return getattr(self.estimator, "s", math.nan)
 
     def _follow_estimator(self) -> None:
         """What depends on whether x3 is measured or the model's: MDSC's beta^ adapts only on a
