@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 
-from pneuservo.config.typed import spec
+from pneuservo.config.typed import Invalid, spec
 from pneuservo.model import P_ATM, Coefficients, Cylinder
 from pneuservo.plant.sensors import SensorNoise
 
@@ -86,6 +86,11 @@ class PressureParams:
                       "scale s = m_model/m_true (0 = s held at 1)")
     s_prior: float = spec(0.5, gt=0, le=10, doc="standard deviation of s at reset")
     s_range: tuple[float, float] = spec((0.25, 4.0), gt=0, le=100, doc="projection of s")
+
+    def check(self) -> None:
+        lo, hi = self.s_range  # s restarts at 1 (the axis model's mass): inside, or the projection fights it
+        if not lo < 1.0 < hi:
+            raise Invalid("s_range", f"must be min < 1 < max (s = m_model/m_true), got {list(self.s_range)}")
 
 
 @dataclass(frozen=True)

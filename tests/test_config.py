@@ -46,6 +46,10 @@ MALFORMED = [
     ("delay-not-integer", "simulator:\n  sensor: {delay: 1.5}\n", "simulator.sensor.delay: must be an integer"),
     ("unknown-plant", "simulator: {plant: hybrid}\n", "simulator.plant: must be one of linear, nonlinear"),
     ("negative-viscous", "axis: {K_v: -3}\n", "axis.K_v: must be >= 0"),
+    ("s-range-inverted", "estimator:\n  pressure: {s_range: [4, 0.25]}\n",
+     "estimator.pressure.s_range: must be min < 1 < max"),
+    ("s-range-without-1", "estimator:\n  pressure: {s_range: [1.5, 4]}\n",
+     "estimator.pressure.s_range: must be min < 1 < max"),
 ]
 
 
