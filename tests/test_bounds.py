@@ -115,3 +115,25 @@ def test_forced_unstable_gains_on_the_daemon_fault_405_with_the_outputs_safe():
         assert 302 not in [f["code"] for f in faults]  # before the following-error check's 200 ms
     finally:
         d.stop()
+
+
+def test_reload_names_what_it_does_not_apply():
+    """A reload applies gains, limits and the drive's settings; a changed key of the rig,
+    realtime (realtime.prefetch, phase_cpu), the estimator or the running law waits for the
+    next start: it was reloaded without a word (the daemon section alone was named)."""
+    d = Daemon()
+    try:
+        cfg = yaml.safe_load(d.config.read_text()) or {}
+        cfg.setdefault("realtime", {}).update(prefetch=0.0, phase_cpu=True)
+        cfg.setdefault("estimator", {}).setdefault("pressure", {})["q_s"] = 0.0
+        cfg.setdefault("controller", {})["kind"] = "dsc"
+        cfg.setdefault("safety", {})["following_error"] = 0.05  # applied: not in the list
+        d.config.write_text(yaml.safe_dump(cfg))
+        assert d.request("reload")["ok"]
+    finally:
+        logs = d.stop()
+    events = [json.loads(line) for line in logs.splitlines() if line.startswith("{")]
+    ignored = [e for e in events if e["event"] == "reload_ignored"]
+    assert len(ignored) == 1 and ignored[0]["level"] == "warning", ignored
+    assert ignored[0]["keys"] == ["controller.kind", "estimator.pressure.q_s", "realtime.phase_cpu",
+                                  "realtime.prefetch"], ignored[0]

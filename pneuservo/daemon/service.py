@@ -48,6 +48,29 @@ TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop t
 STATS_PERIOD = 10.0  # s: the loop_stats log event
 
 
+
+# What a reload applies: the drive's gains, limits and settings (Drive.apply_config) and the
+# service's recorder; the rest (the rig, realtime, the estimator, the axis, the loop's period,
+# the running law) is the loop's as it started.
+RELOADED = ("controller", "safety", "drive", "telemetry")
+
+
+def ignored_changes(old: Any, new: Any) -> list[str]:
+    """The dotted keys a reload from ``old`` to ``new`` changes but does not apply."""
+    from pneuservo.config.typed import to_dict
+
+    def changes(path: str, x: Any, y: Any) -> list[str]:
+        if isinstance(x, dict) and isinstance(y, dict):
+            return [k for name in x.keys() | y.keys() for k in changes(f"{path}.{name}", x.get(name), y.get(name))]
+        return [path] if x != y else []
+
+    a, b = to_dict(old), to_dict(new)
+    a["controller"] = {"kind": a["controller"]["kind"]}  # the running law stays; its gains reload
+    b["controller"] = {"kind": b["controller"]["kind"]}
+    keys = [k for section in a if section == "controller" or section not in RELOADED
+            for k in changes(section, a[section], b[section])]
+    return sorted(k for k in keys if k != "daemon.socket")  # the socket is the command line's
+
 class Service(SocketServer):
     """The service's state; ``run()`` serves until the loop side closes."""
 
@@ -150,10 +173,9 @@ class Service(SocketServer):
         except ConfigError as exc:
             self.answer(client, client_id, False, error=f"reload: refused, nothing changed: {exc}")
             return
-        changed = [f.name for f in dataclasses.fields(new.daemon) if f.name != "socket"
-                   and getattr(new.daemon, f.name) != getattr(self.cfg.daemon, f.name)]
+        changed = ignored_changes(self.cfg, new)
         if changed:
-            self.log.warning("reload_daemon_section_ignored", keys=changed, reason="applies at the next start")
+            self.log.warning("reload_ignored", keys=changed, reason="applies at the next start")
         new = dataclasses.replace(new, daemon=self.cfg.daemon)
         self.log.info("reload", file=str(self.config_path or "default"))
         self.warn_changes(self.cfg, new)
