@@ -11,7 +11,8 @@ runs it (benchmarks/daemon_runs.py: run_loop at SCHED_FIFO 50 on CPU 0, enabled,
 50 mm 1 Hz sine):
 - udp: the bus path, udp_multicast against `pneuservo sim-plant` in a network namespace:
   Rig.read() receives and checks the DSP's frames through python-can, Rig.write() encodes
-  and sends the command;
+  and sends the command; a frame that arrived in the spin's first half was already taken
+  then (realtime.prefetch, Rig.prefetch), before the deadline and outside every phase;
 - sim: the in-process simulated rig, whose read() also steps the emulated DSP and its
   nonlinear plant (which a real rig does not run).
 The figures are Loop.run's LoopStats: p50/p99/p99.9/max of each phase (read, control,
@@ -59,7 +60,7 @@ def measure(cycles: int, paths: tuple[str, ...], log, phase_cpu: bool = False) -
             rows[kind] = {"phases": f["phases"], "cycle": f["cycle"], "compute": f["compute"],
                           "write_latency": f["write"], "overruns": f["overruns"], "cycles": f["cycles"],
                           "missed": f["missed"], "cpu_per_s": round(f["cpu_per_s"], 4),
-                          "placement": daemon_runs.placement_text(f["placement"]),
+                          "placement": daemon_runs.placement_text(f["placement"]), "prefetch": f["prefetch"],
                           **{k: f[k] for k in ("dsp_max_late_ms", "dsp_watchdog_trips") if k in f}}
             log(f"{path} {kind}: cycle p50/p99 {f['cycle']['p50']:.0f}/{f['cycle']['p99']:.0f} us, housekeeping p99 "
                 f"{f['phases']['housekeeping']['p99']:.0f} us, read/control/write p99 {f['phases']['read']['p99']:.0f}/"

@@ -80,6 +80,7 @@ def child(argv: list[str]) -> int:
     code = run_loop(cfg, duration=args.duration, socket=args.socket, enable=True, trajectory=TRAJECTORY,
                     record=args.record, overrides=tuple(args.overrides), summary=summary)
     summary["placement"] = sched_of(os.getpid())  # as run_loop's real-time measures left this process
+    summary["prefetch"] = cfg.realtime.prefetch if cfg.rig.backend != "sim" else 0.0  # the rig's share of the spin
     args.child.write_text(json.dumps(jsonable(summary)))
     return code
 
@@ -136,6 +137,7 @@ def _run(path: str, cycles: int, spin_us: float, controller: str | None, profile
         f["placement"]["sim-plant"] = extra.pop("dsp_placement")
     f.update(extra, path=path, spin_us=spin_us, controller=controller or "configured")
     f["frames"], f["lost"] = summary["rig"]["frames"], summary["rig"]["lost"]
+    f["prefetch"] = summary.get("prefetch", 0.0)
     return f
 
 

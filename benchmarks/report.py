@@ -186,7 +186,13 @@ def placement_notes(lat: dict | None, cost: dict | None) -> list[str]:
                  f"{sorted(late)[len(late) // 2]:.2f} ms), its watchdog tripped {trips} times.")
     if lat:
         text += f" cyclictest ran on CPU {lat['loop_cpu']} at SCHED_FIFO {lat['priority']}, as the loop."
-    return [text]
+    out = [text]
+    shares = {r["prefetch"] for r in runs if r.get("prefetch")}
+    if shares:
+        out.append(f"On the bus path the rig took the frames that arrived in the first {max(shares):.0%} of the spin "
+                   "(realtime.prefetch): that receive ran before the deadline, in no phase and not in the whole "
+                   "cycle; the deadline-to-write latency includes what it saves, `read` is the last poll.")
+    return out
 
 
 # -- REPORT.md --------------------------------------------------------------------------

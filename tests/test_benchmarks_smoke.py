@@ -87,6 +87,7 @@ def test_cycle_cost_quick(tmp_path):
                        if name != "commands"), (path, kind)
             assert r["write_latency"]["p50"] >= r["compute"]["p50"] - 1  # the write comes after the compute
     bus = res["paths"]["udp"]
+    assert {r["prefetch"] for r in bus.values()} == {0.5} and {r["prefetch"] for r in res["paths"]["sim"].values()} == {0}
     for r in bus.values():  # as the kernel had it: the emulated DSP on the other core, never the loop's
         assert r["placement"] == (f"loop CPU {rt_env.LOOP_CPU} SCHED_FIFO {rt_env.PRIORITY}, sim-plant CPU "
                                   f"{daemon_runs.DSP_CPU} SCHED_FIFO {daemon_runs.DSP_PRIORITY}"), r["placement"]
@@ -134,6 +135,7 @@ def test_loop_latency_quick_and_report(tmp_path):
     md = (tmp_path / "REPORT.md").read_text()
     assert "re-rendered with `--reuse`" in md and lat["date"] in md and "not measured" in md
     assert f"Placement, as the kernel had it in each run: loop CPU {rt_env.LOOP_CPU} SCHED_FIFO" in md
+    assert "arrived in the first 50% of the spin (realtime.prefetch)" in md  # the bus path's runs took it
 
 
 def test_placement_reads_back_both_placements(tmp_path):
@@ -147,3 +149,24 @@ def test_placement_reads_back_both_placements(tmp_path):
         assert row["cycle"]["p50"] > 0 and row["dsp_max_late_ms"] is not None
     assert set(res["ratio_same_over_other"]) == {f"{k} {q}" for k in ("cycle", "read", "write") for q in ("p50", "p99")}
 
+
+def test_run_all_names_a_missing_script(tmp_path):
+    data, why = run_all.run_script("no_such_benchmark", [], tmp_path / "x.json", log=lambda s: None)
+    assert data is None and "benchmarks/no_such_benchmark.py is not there" in why
+
+
+@pytest.mark.slow
+def test_sim_throughput_stays_inside_its_budget_and_says_what_it_skipped(tmp_path):
+    """A budget too small for the N = 10 batches: they are skipped and named, never extrapolated,
+    and the report renders the skipped rows."""
+    out = tmp_path / "sim_throughput.json"
+    subprocess.run([sys.executable, str(BENCH / "sim_throughput.py"), "--quick", "--budget", "0.01", "--out",
+                    str(out)], cwd=REPO, check=True, timeout=600, capture_output=True)
+    sim = json.loads(out.read_text())
+    rows = {(r["plant"], r["N"]): r for r in sim["batch"]}
+    assert set(rows) == {("linear", 1), ("linear", 10), ("nonlinear", 1), ("nonlinear", 10)}
+    for plant in ("linear", "nonlinear"):
+        assert rows[(plant, 1)]["wall_s"] > 0 and "skipped" not in rows[(plant, 1)]
+        assert rows[(plant, 10)]["skipped"].startswith("skipped: predicted") and "wall_s" not in rows[(plant, 10)]
+    assert len(sim["skipped"]) == 2 and sim["budget_s"] == 0.01 and sim["batch_1000x2s_wall_s"] is None
+    assert any("skipped: predicted" in line for line in report._sim(sim))
