@@ -29,11 +29,12 @@ from pneuservo.daemon.supervisor import Supervisor
 from pneuservo.sim import Scenario
 
 SEEDS = paper.SEEDS
-# The at-rest window: MDSC's step run goes on to REST_TO, and its valve switchings from REST_FROM
-# (the step at 0.1 s has settled: 2 % in 0.1 s, the last 0.1 mm of stick-slip within 0.5 s) are
-# counted over 3 s, so that one switching reads 0.33 a second, not 2 as over the former 0.5 s.
+# The at-rest window: MDSC's step run goes on to REST_TO, and its valve switchings are counted over
+# the 3 s from REST_FROM, when `pneuservo paper`'s rest case starts counting too (the step at 0.1 s
+# has settled: 2 % within 0.1 s, and the last 0.1 mm of stick-slip hunting ends by 1.05 s on every
+# scenario that settles), so that one switching reads 0.33 a second, not 2 as over the former 0.5 s.
 # The step's own metrics stay those of its 1.5 s (paper.py's case), on the same samples.
-REST_FROM, REST_TO = 1.0, 4.0  # s
+REST_FROM, REST_TO = 1.5, 4.5  # s
 RECORD = ("x_ref", "x", "x_true", "u", "x1_fb", "x2_fb", "x3_fb", "p1", "p2", "valve")
 
 
