@@ -8,7 +8,8 @@ control design:
 - hysteresis h: the valve changes side only once u has the other sign and |u| > h/2;
 - a minimum dwell t_d (never below the spool time): no switch within t_d of the last one;
 - holding at rest: while the motion is complete and |S1| inside the hold band, the valve keeps
-  its side whatever the sign of u, and the regulator pressure carries the load.
+  its side whatever the sign of u, and the regulator pressure carries the load; it lets go once
+  the error has stayed outside the band as long as it had to stay inside it to hold.
 
 On the current side the regulator gets the part of u that pushes that way, 0 gauge otherwise:
 ``ValveSelector.apply`` returns that applied command, signed, which is what the rig gets and
@@ -92,25 +93,36 @@ def set_pressure(u: float, valve: Valve) -> float:
 class Holding:
     """Whether the valve holds its side: the reference at rest and |S1| <= band for ``settle`` s.
 
-    It lets go at once when |S1| leaves the band (or the reference moves), and holds again only
-    after another ``settle`` inside it. band = 0 never holds.
+    It lets go at once when the reference moves or |S1| passes twice the band (a new step, a
+    push), and when |S1| has stayed outside the band for ``settle`` s: a reading's noise that
+    crosses the band for a few samples while the piston stands still is not a move (a piston
+    stuck 0.09 mm off read 0.10-0.11 mm now and then, and a release at the first such sample set
+    the loop hunting through stiction, docs/control.md section 1). After letting go it holds again
+    only after another ``settle`` inside the band. band = 0 never holds.
     """
 
-    __slots__ = ("band", "settle", "inside")
+    __slots__ = ("band", "settle", "inside", "outside", "held")
 
     def __init__(self, band: float, settle: float) -> None:
         self.band, self.settle = band, settle
-        self.inside = 0.0
+        self.reset()
 
     def update(self, dt: float, S1: float, at_rest: bool) -> bool:
-        if at_rest and abs(S1) <= self.band:
+        if not at_rest or self.band <= 0.0:
+            self.reset()
+        elif abs(S1) <= self.band:
             self.inside += dt
+            self.outside = 0.0
+            self.held = self.held or self.inside >= self.settle
         else:
             self.inside = 0.0
-        return self.band > 0.0 and self.inside >= self.settle
+            self.outside += dt
+            self.held = self.held and self.outside < self.settle and abs(S1) <= 2.0 * self.band
+        return self.held
 
     def reset(self) -> None:
-        self.inside = 0.0
+        self.inside = self.outside = 0.0
+        self.held = False
 
 
 class ValveSelectorBatch:
@@ -124,12 +136,20 @@ class ValveSelectorBatch:
         self.valve_a = np.ones(n, bool)  # Valve.A
         self.since = np.full(n, math.inf)
         self.inside = np.zeros(n)
+        self.outside = np.zeros(n)
+        self.held = np.zeros(n, bool)
         self.switchings = np.zeros(n, np.int64)
 
     def apply(self, u: np.ndarray, dt: float, S1: np.ndarray, at_rest: np.ndarray | bool) -> np.ndarray:
         """Holding.update, then ValveSelector.apply, per column."""
-        self.inside = np.where(at_rest & (np.abs(S1) <= self.band), self.inside + dt, 0.0)
-        hold = (self.band > 0.0) & (self.inside >= self.settle)
+        rest = np.broadcast_to(at_rest, self.band.shape) & (self.band > 0.0)
+        inb = rest & (np.abs(S1) <= self.band)
+        self.inside = np.where(inb, self.inside + dt, 0.0)
+        self.outside = np.where(rest & ~inb, self.outside + dt, 0.0)
+        near = np.abs(S1) <= 2.0 * self.band
+        self.held = rest & np.where(inb, self.held | (self.inside >= self.settle),
+                                    self.held & (self.outside < self.settle) & near)
+        hold = self.held
         self.since = self.since + dt
         free = ~hold & (self.since >= self.dwell)
         new = np.where(u > self.half_band, True, np.where(u < -self.half_band, False, self.valve_a))

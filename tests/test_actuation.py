@@ -81,8 +81,14 @@ def test_holding_keeps_the_side_and_lets_go_outside_the_band() -> None:
     assert flags == [False, False, True, True]  # 3 ms inside the band, the reference at rest
     assert sel.apply(5e4, 0.001) == 5e4
     assert sel.apply(-5e4, 0.001, hold=True) == 0.0 and sel.valve is Valve.A  # held: no switch
-    assert hold.update(0.001, 2e-4, True) is False  # the error left the band
+    # the error leaves the band: a reading or two outside is noise, 3 ms (settle) outside a move
+    assert [hold.update(0.001, 1.5e-4, True) for _ in range(3)] == [True, True, False]
     assert sel.apply(-5e4, 0.001, hold=False) == -5e4 and sel.valve is Valve.B
+    assert [hold.update(0.001, 5e-5, True) for _ in range(3)] == [False, False, True]  # settle inside again
+    assert hold.update(0.001, 2e-4, True) and hold.update(0.001, 5e-5, True)  # one sample out: still held
+    assert hold.update(0.001, 5e-5, False) is False  # the reference moves: at once
+    assert [hold.update(0.001, 5e-5, True) for _ in range(3)][-1]
+    assert hold.update(0.001, 2.5e-4, True) is False  # past twice the band (a step, a push): at once
 
 
 def test_dwell_below_the_spool_time_is_refused() -> None:

@@ -122,7 +122,7 @@ def test_beta_stops_winding_up_under_saturation():
 
 def test_adaptation_is_the_euler_step_of_the_laws():
     g = MDSCGains(gamma_theta=(3.0, 2.0, 1.0), eta_theta=(0.1, 0.2, 0.3), gamma_beta=1e-6, eta_beta=0.5,
-                  gamma_D=10.0, eta_D=0.1, gamma_0=7.0, eta_0=0.5, d00=2.0)
+                  gamma_D=10.0, eta_D=0.1, delta_D=0.0, gamma_0=7.0, eta_0=0.5, d00=2.0)
     ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
     ctrl.origin = 0.1  # enabled at 0.1 m: the regressor is the absolute position
     ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
@@ -136,12 +136,29 @@ def test_adaptation_is_the_euler_step_of_the_laws():
     assert ctrl.th2 == pytest.approx(th0[1] + DT * 2.0 * x[1] * S3, rel=1e-12)
     assert ctrl.th3 == pytest.approx(th0[2] + DT * 1.0 * x[2] * S3, rel=1e-12)
     assert ctrl.beta == pytest.approx(COEFFS.A / COEFFS.K1 - DT * 1e-6 * ubar * S3, rel=1e-12)
-    assert ctrl.D == pytest.approx(DT * 10.0 * abs(S3), rel=1e-12)
+    assert ctrl.D == pytest.approx(DT * 10.0 * abs(S3), rel=1e-12)  # delta_D = 0: eq 46 as printed
+
+
+def test_D_grows_only_on_S3_beyond_its_dead_zone_and_leaks_inside_it():
+    """D^' = g_D ((|S3| - delta_D)+ - eta_D D^) (docs/control.md 4.5): an S3 inside the dead zone
+    (noise) only lets D^ leak; beyond it D^ grows by the excess."""
+    g = MDSCGains(gamma_D=10.0, eta_D=0.1, delta_D=2.0, gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, gamma_beta=0.0)
+    ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    ctrl.D = 50.0
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 1.5, Reference(0.0)))  # S3 = x3 - x3d = 1.5 - 0
+    assert ctrl.S3 == pytest.approx(1.5)
+    assert ctrl.D == pytest.approx(50.0 - DT * 10.0 * 0.1 * 50.0, rel=1e-12)
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    D = ctrl.D
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, -5.0, Reference(0.0)))
+    assert ctrl.S3 == pytest.approx(-5.0)
+    assert ctrl.D == pytest.approx(D + DT * 10.0 * ((5.0 - 2.0) - 0.1 * D), rel=1e-12)
 
 
 def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
     """Under an x3 that is the model's (the Kalman filter: Estimator.model_x3) beta^ holds."""
-    ctrl = mdsc(MDSCGains(gamma_beta=1e-6, eta_beta=0.5))
+    ctrl = mdsc(MDSCGains(gamma_beta=1e-6, eta_beta=0.5, delta_D=0.0))
     ctrl.adapt_beta = False
     ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
     u = ctrl.update(0.0, DT, 0.001, 0.02, 0.5, Reference(0.002, 0.01))
@@ -233,3 +250,13 @@ def test_registry_imports_a_law_only_when_chosen():
     assert out.split() == ["False", "False", "True"]
     assert set(REGISTRY) == {"pid", "dsc", "mdsc", "ffopid"}
     assert controller_class("dsc") is DSC
+
+
+def test_on_the_models_x3_D_adapts_as_eq_46_prints_it():
+    """adapt_beta off (the position-only estimate, whose x3 is the model's): no dead zone."""
+    g = MDSCGains(gamma_D=10.0, eta_D=0.1, delta_D=2.0, gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, gamma_beta=0.0)
+    ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+    ctrl.adapt_beta = False
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 1.5, Reference(0.0)))
+    assert ctrl.S3 == pytest.approx(1.5) and ctrl.D == pytest.approx(DT * 10.0 * 1.5, rel=1e-12)

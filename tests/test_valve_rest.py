@@ -55,6 +55,7 @@ def test_the_daemon_holds_the_valve_at_rest_after_a_step(tmp_path):
     import subprocess
 
     from conftest import PNEUSERVO, REPO, finish, last_json
+    from hal.messages import DspState
     from pneuservo.daemon.telemetry import load as load_recording
 
     sock = Path(tempfile.mkdtemp(prefix="psvr-", dir="/tmp")) / "s.sock"  # AF_UNIX paths are short
@@ -69,7 +70,30 @@ def test_the_daemon_holds_the_valve_at_rest_after_a_step(tmp_path):
     assert rc == 0, err[-2000:]
     tracking = last_json(out)["tracking"]
     rec = load_recording(tmp_path / "run.npy")
-    rest = rec[rec["t"] >= rec["t"][0] + 1.2]
-    assert np.count_nonzero(np.diff(rest["valve"])) <= 1  # 1.8 s at rest
+    # 1.8 s at rest while the drive runs: the last sample is the stop, whose valve goes to the
+    # safe side (B) wherever the law left it, which is no switching of the rule
+    rest = rec[(rec["t"] >= rec["t"][0] + 1.2) & (rec["state"] == DspState.ACTIVE)]
+    assert rest.size >= 1790
+    assert np.count_nonzero(np.diff(rest["valve"])) <= 1
     assert np.abs(rest["x"] - rest["x_ref"]).max() < 2e-4  # measured 60 um, the reading's noise included
     assert tracking["valve_switches"] <= 60  # measured 22, the move's; the relay (control.md 1) made hundreds
+
+
+def test_with_10_um_noise_D_hats_dead_zone_keeps_the_sine_s_reversals_from_chattering():
+    """docs/control.md 4.5: eq 46 as printed (delta_D = 0) lets S3's noise hold D^ at D_max, and
+    the gain D^/eps carries the x3 error across the valve's band at each reversal (72 a second
+    worst of seeds 0-7); the dead zone keeps D^ off it (12). Same run, both forms, seeds 0-3
+    (measured 70 -> 32 switchings in all)."""
+    from pneuservo import robustness as rb
+
+    cfg = load()
+    _, sine = rb.cases()
+    noise = rb.scenario("position_noise")
+    per = {}
+    for delta in (0.0, cfg.controller.mdsc.delta_D):
+        c = load(None, [f"controller.mdsc.delta_D={delta}"])
+        per[delta] = rb.run_case(c, [noise], sine, "mdsc", (0, 1, 2, 3))["position_noise"].metrics
+    printed, dead = per[0.0]["switchings_per_s"], per[cfg.controller.mdsc.delta_D]["switchings_per_s"]
+    assert cfg.controller.mdsc.delta_D > 0.0
+    assert dead.max() <= 12 and dead.sum() <= 0.6 * printed.sum(), (printed, dead)
+    assert per[cfg.controller.mdsc.delta_D]["rms_error"].max() < 0.3e-3  # the nominal tracking floor holds

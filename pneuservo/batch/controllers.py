@@ -143,7 +143,7 @@ class MDSCBatch(DSCBatch):
     def __init__(self, coeffs: Sequence[Coefficients], gains: Sequence[MDSCGains],
                  limits: Sequence[OutputLimits], dt: float) -> None:
         super().__init__(coeffs, gains, limits, dt)
-        for name in ("gamma_beta", "eta_beta", "gamma_D", "eta_D", "D_max", "eps",
+        for name in ("gamma_beta", "eta_beta", "gamma_D", "eta_D", "D_max", "delta_D", "eps",
                      "gamma_0", "eta_0", "d00", "d0_max"):
             setattr(self, name, stack(gains, name))
         self.g1, self.g2, self.g3 = (np.array([g.gamma_theta[i] for g in gains]) for i in range(3))
@@ -187,7 +187,8 @@ class MDSCBatch(DSCBatch):
         self.th2 = np.where(ok, self.th2 + d2, self.th2)
         self.th3 = np.where(ok, self.th3 + d3, self.th3)
         self.d0 = np.where(ok, np.clip(self.d0 + dd0, -self.d0_max, self.d0_max), self.d0)
-        dD = self.gamma_D * (np.abs(S3) - self.eta_D * self.D) * dt
+        dead = self.delta_D if self.adapt_beta else 0.0  # MDSC.adapt: the dead zone on a measured x3 only
+        dD = self.gamma_D * (np.maximum(np.abs(S3) - dead, 0.0) - self.eta_D * self.D) * dt
         self.D = np.where(over * self.beta * -dD * self.sat <= 0.0,
                           np.maximum(0.0, np.minimum(self.D_max, self.D + dD)), self.D)
 

@@ -8,7 +8,7 @@ step changes. Model x3' = th1 x1 + th2 x2 + th3 x3 + lambda u + d, |d| <= D:
     thi^' =  g_i (xi S3 - eta_i (thi^ - thi0))                  th0 = (0, -C/A, -B/A)
     d0^'  =  g_0 (S3 - eta_0 (d0^ - d00))                       (control.md 4.1, the bias)
     beta^' = -g_b (ubar S3 + eta_b (beta^ - beta0))             beta0 = A/K1
-    D^'    =  g_D (|S3| - eta_D D^)                             (eq 46, sigma-modification)
+    D^'    =  g_D ((|S3| - delta_D)+ - eta_D D^)                 (eq 46, sigma-modification, dead zone)
 
 beta^ is projected into beta_range (factors of beta0), d0^ into [-d0_max, d0_max] and D^
 into [0, D_max]. The paper's proof uses sign(S3) and leaks toward zero; control.md (followed
@@ -70,6 +70,14 @@ class MDSCGains(DSCGains):
     made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
     D^ sat(S3/eps) adds up to D_max/eps to k3 near S3 = 0: keep (k3 + D_max/eps) dt below
     1 (here 0.9 at 1 kHz), or the S3 loop overshoots within one period.
+    D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
+    docs/control.md 4.5): as eq 46 prints it, S3's noise alone held D^ at D_max in every run,
+    and that gain carried the x3 error across the valve's band at each reversal of a sine.
+    `python -m benchmarks.robust_term` (seeds 0-7, worst, 1 Hz 50 mm sine): switchings a
+    second nominal 6 -> 4, regulator lag 60 ms 38 -> 10, 10 um noise 72 -> 12; RMS 0.17 ->
+    0.19 mm, 0.23 -> 0.28 mm, 0.21 -> 0.19 mm. delta_D = 1.5 or 2 cut the switchings further
+    but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the model's x3
+    (adapt_beta off: the position-only estimate) D^ adapts as eq 46 prints it.
 
     k3 = 150 /s (DSC keeps 100): retuned with the honest filter discretisation (control.md
     section 3), which removed the accidental lead the gains above were tuned against. With
@@ -111,6 +119,7 @@ class MDSCGains(DSCGains):
     gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
     eta_D: float = spec(2.5e-4, ge=0, le=1.0, doc="leakage of D^ toward 0")
     D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
+    delta_D: float = spec(1.0, ge=0, le=1e3, unit="m/s^2", doc="dead zone: D^ grows on |S3| - delta_D only")
     eps: float = spec(2.0, gt=0, le=1e3, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
 
     def check(self) -> None:
@@ -192,7 +201,10 @@ class MDSC(DSC):
             self.th3 += d3
             d0 = self.d0 + dd0
             self.d0 = -g.d0_max if d0 < -g.d0_max else g.d0_max if d0 > g.d0_max else d0
-        dD = g.gamma_D * (abs(S3) - g.eta_D * self.D) * dt
+        # eq 46 on |S3| beyond the dead zone delta_D (control.md 4.5): the noise of a measured x3
+        # is no bound to learn; on the model's x3 (adapt_beta off) eq 46 as printed
+        excess = abs(S3) - (g.delta_D if self.adapt_beta else 0.0)
+        dD = g.gamma_D * ((excess if excess > 0.0 else 0.0) - g.eta_D * self.D) * dt
         if over * self.beta * -dD * self.sat <= 0.0:
             self.D = max(0.0, min(g.D_max, self.D + dD))
 
