@@ -59,6 +59,10 @@ _REBOOTED = int(Status.REBOOTED)
 _SENSOR_FAULT = int(Status.SENSOR_FAULT)
 BUS_ERROR = 209  # pneuservo.daemon.supervisor.FaultCode.BUS_ERROR
 E2E_REFUSED = 210  # pneuservo.daemon.supervisor.FaultCode.E2E_REFUSED
+# Wire units one prefetch reads: the spin calls it until shortly before the deadline, so one
+# call must stay short under a flood (max_rx units, rig.e2e.max_rx_frames 16, took 120-390 us
+# on this machine: past the deadline); read keeps max_rx.
+PREFETCH_READS = 4
 
 
 class BusFault(RigError):
@@ -200,7 +204,12 @@ class Rig(Closeable):
         """Take what has arrived so far into ``sample`` (see the module docstring); ``read``
         completes the cycle's reading."""
         if not self._closed:
-            self._receive()
+            link = self.link
+            max_rx, link.max_rx = link.max_rx, PREFETCH_READS
+            try:
+                self._receive()
+            finally:
+                link.max_rx = max_rx
 
     def _receive(self) -> float:
         """Poll the link once; the newest sensor frame taken into ``sample``. Returns the clock."""

@@ -368,3 +368,41 @@ def test_a_datagram_of_the_wrong_shape_costs_no_memory_and_is_malformed() -> Non
     assert out["seqs"] == [7], out
     assert out["stats"]["malformed"] == 5 and out["stats"]["crc"] == 0, out["stats"]
     assert out["peak"] < 1 << 20, out  # bytes: nothing near the 64 MiB asked for
+
+
+RIG_PREFETCH_FLOOD = """
+import argparse, json, socket, time
+from hal.drivers.can_link import CanLink
+from hal.messages import SensorFrame
+from hal.rig import PREFETCH_READS, Rig
+from pneuservo.config.loader import load
+from pneuservo.cli.busargs import apply_bus_arguments
+cfg = apply_bus_arguments(load(), argparse.Namespace(interface="udp_multicast", channel="{group}", bitrate=None,
+                                                     serial=None))
+with Rig(CanLink(cfg.rig.can, "pc", cfg.rig.e2e), cfg.rig) as rig, CanLink(cfg.rig.can, "dsp", cfg.rig.e2e) as dsp:
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for _ in range(200):  # a flood waiting: datagrams the link reads and counts as malformed
+        udp.sendto(b"x" * 40, ("{group}", 43113))
+    dsp.send(SensorFrame(0, 0.1, 2e5, 3e5))
+    time.sleep(0.05)
+    rig.prefetch()
+    taken = rig.link.stats["malformed"]
+    s = rig.read()
+    print(json.dumps({{"prefetch": taken, "after_read": rig.link.stats["malformed"], "max_rx": rig.link.max_rx,
+                      "reads": PREFETCH_READS}}))
+"""
+
+
+def test_one_prefetch_reads_a_few_units_so_a_flood_cannot_push_it_past_the_deadline() -> None:
+    """The spin calls Rig.prefetch until 100 us before the deadline; one call under a flood
+    read max_rx units (16: 120-390 us of Python under load), so the last call ran past the deadline and
+    the read's 64 came on top. A call reads a few units; the read keeps its max_rx."""
+    from hal.bench.netns import NetNs
+
+    with NetNs() as ns:
+        res = ns.run([sys.executable, "-c", RIG_PREFETCH_FLOOD.format(group=ns.group)], capture_output=True,
+                     text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["prefetch"] == out["reads"] <= 8, out
+    assert out["after_read"] == out["reads"] + out["max_rx"], out  # the read's own bound (rig.e2e.max_rx_frames)
