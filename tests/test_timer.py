@@ -122,7 +122,11 @@ def test_real_policy_idle_work_runs_in_the_spin_s_first_half_only():
     policy = RealTime(spin=spin, idle=lambda: calls.append(time.monotonic_ns()))
     timer = Timer(0.002, policy)
     seen = 0
-    for _ in range(30):
+    # A loaded machine's sleep can come back inside the spin's second half for 30 cycles in a
+    # row (seen: 0 of 30): go on, up to 2 s, until 10 cycles had the time.
+    for _ in range(1000):
+        if seen >= 10:
+            break
         calls.clear()
         timer.wait()
         assert timer.wake >= timer.deadline
