@@ -634,3 +634,18 @@ def test_reset_estimates_restarts_the_mass_scale_an_external_shove_taught_and_st
     assert b.drive.state is S.ENABLED and b.drive.faults == []
     b.cmd("controller", kind="dsc")
     assert b.drive.status()["s"] == b.drive.estimator.s  # the estimator's, whichever law runs
+
+
+def test_a_command_s_reply_shows_the_fault_of_the_state_it_reports(bench):
+    """The replies of reset-fault and enable came with the fault the last cycle's output held:
+    "disabled", fault 101 and no message, then "enabled" with fault 101 (the status snapshot
+    in a command's cycle the same). The fault is the drive's own, as its state and message are."""
+    b = bench().enabled()
+    b.inject(InjectKind.SILENCE, 0.0, 0.05)
+    b.run(200)
+    st = b.drive.status()
+    assert st["state"] == "fault" and st["fault"] == 101 and st["fault_message"], st
+    r = b.cmd("reset-fault")
+    assert (r["state"], r["fault"], r["fault_message"]) == ("disabled", 0, ""), r
+    r = b.cmd("enable")
+    assert (r["state"], r["fault"]) == ("enabled", 0), r

@@ -404,6 +404,12 @@ class Drive:
             reset_scale()
 
     @property
+    def fault_code(self) -> int:
+        """The latched fault's code, 0 if none: status (out.fault is the last cycle's, and a
+        command since, reset-fault or enable, has changed the state it goes with)."""
+        return int(self.latched.code) if self.latched is not None else 0
+
+    @property
     def mass_scale(self) -> float:
         """The pressure estimate's s = m_model/m_true (NaN for an estimator without one): status."""
         return getattr(self.estimator, "s", math.nan)

@@ -44,7 +44,7 @@ DRIVE: tuple[tuple[str, Getter, str], ...] = (
     ("state", "state.value", TEXT),
     ("controller", "kind", TEXT),
     ("mode", "gen.mode.value", TEXT),
-    ("fault", "out.fault", INT),
+    ("fault", "fault_code", INT),  # the drive's own, as state and fault_message: out's is the last cycle's
     ("fault_message", lambda d: d.latched.message if d.latched is not None else "", TEXT),
     ("active_faults", lambda d: [r.code.name.lower() for r in d.active_faults()], TEXT),
     ("x", "x", NUM),
