@@ -272,6 +272,11 @@ def view(daemon: Path) -> Iterator[ViewServer]:
     threads = [feed, link, threading.Thread(target=server.serve_forever, args=(0.1,), daemon=True)]
     for t in threads:
         t.start()
+    # The daemon's first status reaches the hub within a poll; under load later than a test's
+    # first look at it (hub.status was still empty: "state" missing, not "disabled").
+    deadline = time.monotonic() + 30
+    while "state" not in hub.status and time.monotonic() < deadline:
+        time.sleep(0.05)
     try:
         yield server
     finally:
