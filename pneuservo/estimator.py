@@ -82,7 +82,7 @@ class PressureParams:
     measurement_noise: float | None = spec(None, gt=0, unit="m RMS", doc=_R_DOC)
     friction_velocity: float = spec(0.02, gt=0, unit="m/s", doc="smoothing of the Coulomb term's sign")
     gate: float = spec(0.0, ge=0, unit="sigma", doc=_GATE_DOC)
-    q_s: float = spec(1e-3, ge=0, unit="1/s", doc="intensity of the random walk of the force-to-acceleration "
+    q_s: float = spec(1e-3, ge=0, le=1.0, unit="1/s", doc="intensity of the random walk of the force-to-acceleration "
                       "scale s = m_model/m_true (0 = s held at 1)")
     s_prior: float = spec(0.5, gt=0, le=10, doc="standard deviation of s at reset")
     s_range: tuple[float, float] = spec((0.25, 4.0), gt=0, le=100, doc="projection of s")

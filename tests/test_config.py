@@ -48,6 +48,7 @@ MALFORMED = [
     ("negative-viscous", "axis: {K_v: -3}\n", "axis.K_v: must be >= 0"),
     ("s-range-inverted", "estimator:\n  pressure: {s_range: [4, 0.25]}\n",
      "estimator.pressure.s_range: must be min < 1 < max"),
+    ("q-s-unbounded", "estimator:\n  pressure: {q_s: 1.0e9}\n", "estimator.pressure.q_s: must be <= 1"),
     ("s-range-without-1", "estimator:\n  pressure: {s_range: [1.5, 4]}\n",
      "estimator.pressure.s_range: must be min < 1 < max"),
 ]
