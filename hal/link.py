@@ -104,17 +104,18 @@ class Link(Closeable, ABC):
             return
         self._link_stats["tx"] += 1
 
-    def poll(self, max_msgs: int = 64) -> list[Message]:
+    def poll(self, max_msgs: int = 64, reads: int | None = None) -> list[Message]:
         """Return up to ``max_msgs`` received messages that passed the checks, without waiting.
 
-        Reads at most ``max_rx`` wire units; a receive that fails is counted in
+        Reads at most ``reads`` wire units (default ``max_rx``); a receive that fails is counted in
         ``bus_errors`` (and ends this poll), one the driver cannot parse in ``malformed``.
         """
         if self._closed:
             raise RigError(f"{type(self).__name__} is closed")
         out: list[Message] = []
         pending = self._pending
-        reads = self.max_rx
+        if reads is None:
+            reads = self.max_rx
         while len(out) < max_msgs:
             if pending:
                 out.append(pending.popleft())

@@ -175,13 +175,9 @@ class Rig(Closeable):
         """Discard what waited on the link (a backlog from start-up), and restart the streams: the
         loop calls this just before its first cycle. Returns the messages discarded."""
         self._require_open()
-        n, max_rx = 0, self.link.max_rx
-        self.link.max_rx = limit
-        try:
-            while n < limit and (got := self.link.poll(max_msgs=limit)):
-                n += len(got)
-        finally:
-            self.link.max_rx = max_rx
+        n = 0
+        while n < limit and (got := self.link.poll(max_msgs=limit, reads=limit)):
+            n += len(got)
         reset = getattr(self.link.codec, "reset_counters", None)
         if reset is not None:
             reset()
@@ -204,17 +200,13 @@ class Rig(Closeable):
         """Take what has arrived so far into ``sample`` (see the module docstring); ``read``
         completes the cycle's reading."""
         if not self._closed:
-            link = self.link
-            max_rx, link.max_rx = link.max_rx, PREFETCH_READS
-            try:
-                self._receive()
-            finally:
-                link.max_rx = max_rx
+            self._receive(PREFETCH_READS)
 
-    def _receive(self) -> float:
-        """Poll the link once; the newest sensor frame taken into ``sample``. Returns the clock."""
+    def _receive(self, reads: int | None = None) -> float:
+        """Poll the link once (at most ``reads`` wire units, default the link's max_rx); the
+        newest sensor frame taken into ``sample``. Returns the clock."""
         frame: SensorFrame | None = None
-        for msg in self.link.poll():
+        for msg in self.link.poll(reads=reads):
             if type(msg) is SensorFrame:
                 self._count_gap(msg)
                 frame = msg

@@ -358,8 +358,8 @@ def test_pressure_limit(bench):
 class NoHeartbeatLink(InprocLink):
     """A DSP whose heartbeat task died: sensor frames still come."""
 
-    def poll(self, max_msgs: int = 64):
-        return [m for m in super().poll(max_msgs) if type(m) is not Heartbeat]
+    def poll(self, max_msgs: int = 64, reads: int | None = None):
+        return [m for m in super().poll(max_msgs, reads) if type(m) is not Heartbeat]
 
 
 def test_dsp_heartbeat_timeout(bench):

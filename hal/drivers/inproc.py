@@ -67,10 +67,10 @@ class InprocLink(Link):
         """The simulated time [s]: the DSP's."""
         return self.dsp.t
 
-    def poll(self, max_msgs: int = 64) -> list[Message]:
+    def poll(self, max_msgs: int = 64, reads: int | None = None) -> list[Message]:
         if not self.closed:
             self._inbox.extend(self.dsp.tick())
-        return super().poll(max_msgs)
+        return super().poll(max_msgs, reads)
 
     def _send_raw(self, unit: Any) -> None:
         self.dsp.on_message(unit)
