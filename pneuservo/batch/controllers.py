@@ -135,7 +135,7 @@ class DSCBatch(_Limits):
 
 class MDSCBatch(DSCBatch):
     """pneuservo.control.mdsc.MDSC per column: adaptive th^, d0^ (projected), beta^ (projected)
-    and D^ sat(S3/eps), with the scalar law's freeze of every estimate whose change would wind
+    and D^ sat(S3/phi) in its widening layer, with the scalar law's freeze of every estimate whose change would wind
     up past the applied u, and its deferred adaptation on the u reported by applied()."""
 
     kind = "mdsc"
@@ -144,7 +144,7 @@ class MDSCBatch(DSCBatch):
                  limits: Sequence[OutputLimits], dt: float) -> None:
         super().__init__(coeffs, gains, limits, dt)
         for name in ("gamma_beta", "eta_beta", "gamma_D", "eta_D", "D_max", "delta_D", "eps",
-                     "gamma_0", "eta_0", "d00", "d0_max"):
+                     "gamma_0", "eta_0", "d00", "d0_max", "lambda_D"):
             setattr(self, name, stack(gains, name))
         self.g1, self.g2, self.g3 = (np.array([g.gamma_theta[i] for g in gains]) for i in range(3))
         self.e1, self.e2, self.e3 = (np.array([g.eta_theta[i] for g in gains]) for i in range(3))
@@ -162,7 +162,7 @@ class MDSCBatch(DSCBatch):
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
-        self.sat = np.clip(self.S3 / self.eps, -1.0, 1.0)
+        self.sat = np.clip(self.S3 / np.maximum(self.eps, self.D / self.lambda_D), -1.0, 1.0)  # MDSC.law's phi
         self.ubar = (-self.k3 * self.S3 - (self.th1 * (x1 + self.origin) + self.th2 * x2 + self.th3 * x3) - self.d0
                      + self.x3d_dot - self.D * self.sat)
         self.u_raw = self.beta * self.ubar  # eq 41
@@ -188,6 +188,7 @@ class MDSCBatch(DSCBatch):
         self.th3 = np.where(ok, self.th3 + d3, self.th3)
         self.d0 = np.where(ok, np.clip(self.d0 + dd0, -self.d0_max, self.d0_max), self.d0)
         dead = self.delta_D if self.adapt_beta else 0.0  # MDSC.adapt: the dead zone on a measured x3 only
+        dead = np.maximum(dead, self.D / self.lambda_D)  # and the layer D^ makes
         dD = self.gamma_D * (np.maximum(np.abs(S3) - dead, 0.0) - self.eta_D * self.D) * dt
         self.D = np.where(over * self.beta * -dD * self.sat <= 0.0,
                           np.maximum(0.0, np.minimum(self.D_max, self.D + dD)), self.D)

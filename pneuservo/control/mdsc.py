@@ -3,17 +3,21 @@
 The surfaces and filters are DSC's (this class reuses its S1/S2/S3 steps); only the last
 step changes. Model x3' = th1 x1 + th2 x2 + th3 x3 + lambda u + d, |d| <= D:
 
-    ubar = -k3 S3 - (th1^ x1 + th2^ x2 + th3^ x3) - d0^ + x3d' - D^ sat(S3/eps)
+    ubar = -k3 S3 - (th1^ x1 + th2^ x2 + th3^ x3) - d0^ + x3d' - D^ sat(S3/phi)
+    phi  = max(eps, D^/lambda_D)                                (the layer widens with D^, 4.6)
     u    = beta^ ubar                                           (eq 41: lambda u = ubar + lambda beta~ ubar)
     thi^' =  g_i (xi S3 - eta_i (thi^ - thi0))                  th0 = (0, -C/A, -B/A)
     d0^'  =  g_0 (S3 - eta_0 (d0^ - d00))                       (control.md 4.1, the bias)
     beta^' = -g_b (ubar S3 + eta_b (beta^ - beta0))             beta0 = A/K1
-    D^'    =  g_D ((|S3| - delta_D)+ - eta_D D^)                 (eq 46, sigma-modification, dead zone)
+    D^'    =  g_D ((|S3| - max(delta_D, D^/lambda_D))+ - eta_D D^)  (eq 46, sigma-mod., dead zones 4.5-4.6)
 
 beta^ is projected into beta_range (factors of beta0), d0^ into [-d0_max, d0_max] and D^
 into [0, D_max]. The paper's proof uses sign(S3) and leaks toward zero; control.md (followed
-here) uses the boundary layer sat(S3/eps) and leaks toward the nominal values, which keeps
-the estimates bounded under sensor noise. A constant load is d0^'s, with a constant
+here) uses the boundary layer sat(S3/phi) and leaks toward the nominal values, which keeps
+the estimates bounded under sensor noise. The layer phi grows with D^ so that inside it the robust
+term is a gain of at most lambda_D on S3 (a time-varying boundary layer, as Slotine and Li's), and
+D^ learns only the S3 outside it: eq 46 with a fixed layer let a sine's reversals pump D^ over 30 s
+until the S3 loop rang through the valve 100 times a second (docs/control.md 4.6). A constant load is d0^'s, with a constant
 regressor: it means the same wherever the drive was enabled. x1 in th1^ x1 is the absolute
 position (``origin`` + the x1 the caller passes, which is relative to the enable position),
 and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
@@ -68,8 +72,12 @@ class MDSCGains(DSCGains):
     load estimate, and it limit-cycled after a re-enable elsewhere. th2^ and th3^ do not
     adapt by default: on a sine they trade against beta^ and
     made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
-    D^ sat(S3/eps) adds up to D_max/eps to k3 near S3 = 0: keep (k3 + D_max/eps) dt below
-    1 (here 0.9 at 1 kHz), or the S3 loop overshoots within one period.
+    D^ sat(S3/phi) adds up to min(D_max/eps, lambda_D) to k3 near S3 = 0: keep that sum times dt
+    below 1 (here 0.3 at 1 kHz), or the S3 loop overshoots within one period.
+    lambda_D = 150 /s and eta_D = 1e-3 (was a fixed layer eps and 2.5e-4; docs/control.md 4.6):
+    over 30 s of the 1 Hz 50 mm sine (seeds 0-3, worst) the valve switched 105 times a second from
+    15 s on, and the 20 mm sine about 250 mm 135; with the widening layer 2 and 6, at 0.23 and 0.27
+    mm RMS. `python -m benchmarks.valve_life` measures it.
     D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
     docs/control.md 4.5): as eq 46 prints it, S3's noise alone held D^ at D_max in every run,
     and that gain carried the x3 error across the valve's band at each reversal of a sine.
@@ -117,10 +125,12 @@ class MDSCGains(DSCGains):
     beta_cap: float = spec(1.5, gt=0, le=100, doc="upper bound of beta^ as a factor of the identified A/K1, "
                            "(A/K1)/s, where the estimate measures the mass scale s")
     gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
-    eta_D: float = spec(2.5e-4, ge=0, le=1.0, doc="leakage of D^ toward 0")
+    eta_D: float = spec(1e-3, ge=0, le=1.0, doc="leakage of D^ toward 0")
     D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
     delta_D: float = spec(1.0, ge=0, le=1e3, unit="m/s^2", doc="dead zone: D^ grows on |S3| - delta_D only")
-    eps: float = spec(2.0, gt=0, le=1e3, unit="m/s^2", doc="boundary layer of sat(S3/eps)")
+    eps: float = spec(2.0, gt=0, le=1e3, unit="m/s^2", doc="least boundary layer of sat(S3/phi)")
+    lambda_D: float = spec(150.0, gt=0, le=1e6, unit="1/s",
+                           doc="gain bound of the robust term inside its layer: phi = max(eps, D^/lambda_D)")
 
     def check(self) -> None:
         lo, hi = self.beta_range
@@ -133,7 +143,7 @@ class MDSCGains(DSCGains):
 
 
 class MDSC(DSC):
-    """DSC's surfaces with adaptive th^, d0^, beta^ and a robust term D^ sat(S3/eps).
+    """DSC's surfaces with adaptive th^, d0^, beta^ and a robust term D^ sat(S3/phi).
 
     reset() is DSC's (filters start at their input); it keeps the estimates, which mean the
     same after a re-enable anywhere (absolute coordinates). reset_estimates() returns them
@@ -161,6 +171,7 @@ class MDSC(DSC):
         self.adapt_beta = True
         self.mass_scale: HasScale | None = None
         self.ubar = self.u_raw = self.sat = 0.0
+        self.phi = gains.eps
         self._pending = self._rest = False
         self._x = (0.0, 0.0, 0.0)
         self._dt = 0.0
@@ -168,7 +179,8 @@ class MDSC(DSC):
     def law(self, x1: float, x2: float, x3: float) -> float:
         """ubar (control.md section 4) and u = beta^ ubar (eq 41), before saturation."""
         g = self.gains
-        s = self.S3 / g.eps
+        self.phi = max(g.eps, self.D / g.lambda_D)  # the layer D^ widens (control.md 4.6)
+        s = self.S3 / self.phi
         self.sat = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
         self.ubar = (-g.k3 * self.S3 - (self.th1 * (x1 + self.origin) + self.th2 * x2 + self.th3 * x3) - self.d0
                      + self.x3d_dot - self.D * self.sat)
@@ -189,7 +201,7 @@ class MDSC(DSC):
             self.beta = max(lo * self._beta0, min(hi * self._beta0, b))
         if self.mass_scale is not None:  # the cap from the identified mass (control.md 4.4)
             self.beta = min(self.beta, max(lo * self._beta0, g.beta_cap * self._beta0 / self.mass_scale.s))
-        # th^, d0^ and D^ move ubar by -dth x, -dd0 and -dD sat(S3/eps); frozen if that winds up.
+        # th^, d0^ and D^ move ubar by -dth x, -dd0 and -dD sat(S3/phi); frozen if that winds up.
         (g1, g2, g3), (e1, e2, e3) = g.gamma_theta, g.eta_theta
         d1 = g1 * (x1 * S3 - e1 * (self.th1 - self.th0[0])) * dt
         d2 = g2 * (x2 * S3 - e2 * (self.th2 - self.th0[1])) * dt
@@ -202,8 +214,11 @@ class MDSC(DSC):
             d0 = self.d0 + dd0
             self.d0 = -g.d0_max if d0 < -g.d0_max else g.d0_max if d0 > g.d0_max else d0
         # eq 46 on |S3| beyond the dead zone delta_D (control.md 4.5): the noise of a measured x3
-        # is no bound to learn; on the model's x3 (adapt_beta off) eq 46 as printed
-        excess = abs(S3) - (g.delta_D if self.adapt_beta else 0.0)
+        # is no bound to learn (on the model's x3, adapt_beta off, none); and beyond the layer
+        # D^/lambda_D that D^ itself makes (4.6), which a ring inside it cannot pump
+        dead = g.delta_D if self.adapt_beta else 0.0
+        layer = self.D / g.lambda_D
+        excess = abs(S3) - (layer if layer > dead else dead)
         dD = g.gamma_D * ((excess if excess > 0.0 else 0.0) - g.eta_D * self.D) * dt
         if over * self.beta * -dD * self.sat <= 0.0:
             self.D = max(0.0, min(g.D_max, self.D + dD))
