@@ -649,3 +649,31 @@ def test_a_command_s_reply_shows_the_fault_of_the_state_it_reports(bench):
     assert (r["state"], r["fault"], r["fault_message"]) == ("disabled", 0, ""), r
     r = b.cmd("enable")
     assert (r["state"], r["fault"]) == ("enabled", 0), r
+
+
+def test_the_replies_of_reset_estimates_and_reset_fault_show_the_estimates_they_reset(bench):
+    """The replies of reset-estimates and reset-fault showed the estimates the last cycle's output
+    held (seen in the daemon: reset-fault answered D 1050, d0 4983 beside s 1; the next status
+    D 0, d0 0). A reply shows the estimates of the state it reports, as the next status does."""
+    b = bench().enabled()
+    c = b.drive.controller
+    names = ("th1", "th2", "th3", "d0", "beta", "D")
+
+    def learn() -> None:
+        b.cmd("trajectory", spec="sine:amplitude=0.02,frequency=1")
+        b.run(3000)
+        st = b.drive.status()
+        assert st["D"] > 1.0 and st["beta"] != c._beta0 and st["d0"] != 0.0, st  # it learnt
+
+    learn()
+    r = b.cmd("reset-estimates")
+    assert {k: r[k] for k in names} == c.estimates() and (r["D"], r["beta"], r["d0"]) == (0.0, c._beta0, 0.0), r
+    learn()
+    b.inject(InjectKind.SILENCE, 0.0, 0.05)
+    b.run(200)
+    assert b.drive.state is S.FAULT
+    r = b.cmd("reset-fault")
+    assert r["state"] == "disabled" and {k: r[k] for k in names} == c.estimates() and r["D"] == 0.0, r
+    r = b.cmd("controller", kind="dsc")
+    assert all(math.isnan(r[k]) for k in names), r  # no estimates under DSC
+    assert {k: b.cmd("controller", kind="mdsc")[k] for k in names} == c.estimates()

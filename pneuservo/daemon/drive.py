@@ -250,12 +250,17 @@ class Drive:
         o.motion_done = active and self._motion_done()
         o.valve = 1 if self.valve.valve == _VALVE_A else -1
         o.valve_switchings = self.valve.switchings
-        c = self.controller
+        self._show_estimates()
+        return o
+
+    def _show_estimates(self) -> None:
+        """The running law's estimates into out (telemetry and status read them there): each
+        cycle, and in a command that changes them or the law, so that its reply shows them."""
+        o, c = self.out, self.controller
         if c.kind == "mdsc":
             o.th1, o.th2, o.th3, o.d0, o.beta, o.D = c.th1, c.th2, c.th3, c.d0, c.beta, c.D
         else:
             o.th1 = o.th2 = o.th3 = o.d0 = o.beta = o.D = math.nan
-        return o
 
     def _motion_done(self) -> bool:
         g = self.gen
@@ -402,6 +407,7 @@ class Drive:
         reset_scale = getattr(self.estimator, "reset_scale", None)
         if reset_scale is not None:  # the mass scale s, which beta^'s cap follows (mdsc.py)
             reset_scale()
+        self._show_estimates()
 
     @property
     def fault_code(self) -> int:
@@ -479,6 +485,7 @@ class Drive:
             if self.state in (DriveState.ENABLED, DriveState.QUICK_STOP):
                 new.reset(self.x1 - self.x0, self.x2, self.x3, self.rel, self.u_cmd)  # bumpless: the law's u now
             self.kind, self.controller = kind, new
+            self._show_estimates()
         return self.status()
 
     def _cmd_gains(self, t: float, name: str, args: dict) -> dict:
