@@ -110,19 +110,15 @@ class Condition:
     margin: float
 
 
-def robust_slope(gains) -> float:
-    """The most MDSC's robust term D^ sat(S3/phi) adds to k3 near S3 = 0 [1/s] (control.md 4.6)."""
-    return min(gains.D_max / gains.eps, gains.lambda_D)
-
-
 def discrete_conditions(kind: str, gains, dt: float) -> list[Condition]:
     """The stability conditions that can be checked at the loop period dt, for DSC and MDSC.
 
     Each surface loop S_i' = -k_i S_i, run once per period, moves S_i by k_i dt of itself
     per period: k_i dt >= 1 overshoots zero within one period and the loop rings or
     diverges, whatever the Lyapunov argument (which is continuous-time) says. MDSC's robust
-    term D^ sat(S3/phi) adds up to min(D_max/eps, lambda_D) to k3 inside its boundary layer
-    (control.md 4.6). Necessary, not
+    term D^ sat(S3/eps) adds up to D_max/eps to k3 inside the boundary layer: the position-only
+    estimate's fixed layer, which a fallback can switch to at any time (the measured x3's layer
+    widens with D^ and adds less, control.md 4.6). Necessary, not
     sufficient: refused unless forced. (tau_i >= 2 dt, the filters', is enforced by the
     config itself.) PID and FFOPID have none that the config can check: [] for them.
     """
@@ -131,8 +127,8 @@ def discrete_conditions(kind: str, gains, dt: float) -> list[Condition]:
     conds = [Condition(f"k{i} dt < 1  (k{i} = {k:g} 1/s: {k * dt:.3g})", k * dt < 1.0, 1.0 - k * dt)
              for i, k in ((1, gains.k1), (2, gains.k2), (3, gains.k3))]
     if kind == "mdsc":
-        k = gains.k3 + robust_slope(gains)
-        conds.append(Condition(f"(k3 + min(D_max/eps, lambda_D)) dt < 1  ({k * dt:.3g})", k * dt < 1.0, 1.0 - k * dt))
+        k = gains.k3 + gains.D_max / gains.eps
+        conds.append(Condition(f"(k3 + D_max/eps) dt < 1  ({k * dt:.3g})", k * dt < 1.0, 1.0 - k * dt))
     return conds
 
 

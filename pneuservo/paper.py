@@ -216,7 +216,12 @@ FLOOR_CASES = tuple(
     + [(Case("at rest after a 50 mm step, 10 um noise", "step:height=0.05,time=0.1", duration=3.0,
              noise=1e-5, eval_from=1.5), ("mdsc",)),
        (Case("step 50 mm", "step:height=0.05,time=0.1", duration=1.5), ("mdsc",)),
-       (Case("sine 1 Hz 50 mm", "sine:amplitude=0.05,frequency=1", duration=2.0), ("mdsc",))])
+       (Case("sine 1 Hz 50 mm", "sine:amplitude=0.05,frequency=1", duration=2.0), ("mdsc",))]
+    # Sustained: counted from 10 s to 30 s. The 2nd second alone hid D^'s drift, which took 15 s to
+    # bring the valve from 2 to 100 switchings a second (docs/control.md 4.6).
+    + [(Case(f"{label}, 10-30 s", traj, duration=30.0, eval_from=10.0), ("mdsc",))
+       for label, traj in (("sine 1 Hz 50 mm", "sine:amplitude=0.05,frequency=1"),
+                           ("20 mm 1 Hz sine about 250 mm", _move_then(0.25, SINE_20)))])
 
 
 def floor_jobs(seeds=SEEDS) -> list[Job]:
@@ -246,7 +251,7 @@ def floor_claims(runs: dict[tuple[str, str], list[dict]]) -> list[Claim]:
         # piston under both laws both errors are 0 and the ratio says nothing.
         ratio = v(case.label, "mdsc", "steady_state_error") / np.maximum(v(case.label, "dsc", "steady_state_error"), 1e-6)
         out.append(Claim(f"load {case.label}: MDSC / max(DSC, 1 um) steady-state error, worst seed", ratio.max(), 0.2))
-    rest, step, sine = (c.label for c, _ in FLOOR_CASES[-3:])
+    rest, step, sine, long_sine, long_end = (c.label for c, _ in FLOOR_CASES[-5:])
     out += [
         Claim(f"valve {rest}: switchings a second, worst seed", v(rest, "mdsc", "switchings_per_s").max(), 1.0),
         Claim(f"valve, {sine}: switchings a second (2nd second), worst seed",
@@ -257,5 +262,9 @@ def floor_claims(runs: dict[tuple[str, str], list[dict]]) -> list[Claim]:
               v(step, "mdsc", "steady_state_error", 1e3).max(), 0.1),
         Claim(f"with these valve settings, {sine}: RMS error [mm], worst seed",
               v(sine, "mdsc", "rms_error", 1e3).max(), 0.3),
+        Claim(f"valve, {long_sine}: switchings a second, worst seed", v(long_sine, "mdsc", "switchings_per_s").max(), 10.0),
+        Claim(f"valve, {long_end}: switchings a second, worst seed", v(long_end, "mdsc", "switchings_per_s").max(), 10.0),
+        Claim(f"with these valve settings, {long_sine}: RMS error [mm], worst seed",
+              v(long_sine, "mdsc", "rms_error", 1e3).max(), 0.3),
     ]
     return out

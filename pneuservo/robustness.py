@@ -35,6 +35,10 @@ SEEDS = paper.SEEDS
 # scenario that settles), so that one switching reads 0.33 a second, not 2 as over the former 0.5 s.
 # The step's own metrics stay those of its 1.5 s (paper.py's case), on the same samples.
 REST_FROM, REST_TO = 1.5, 4.5  # s
+# The sustained sine: MDSC's sine run goes on to SUSTAIN_TO and its valve switchings are counted
+# from SUSTAIN_FROM too. The 2nd second alone hid a drift: D^, pumped by the reversals, took
+# 15 s to bring the valve from 2 to 100 switchings a second (docs/control.md 4.6).
+SUSTAIN_FROM, SUSTAIN_TO = 10.0, 20.0  # s
 RECORD = ("x_ref", "x", "x_true", "u", "x1_fb", "x2_fb", "x3_fb", "p1", "p2", "valve")
 
 
@@ -131,9 +135,12 @@ def _faults(cfg: Config, t: np.ndarray, data: dict[str, np.ndarray], i: int, x0:
 
 
 def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, controller: str,
-             seeds: Sequence[int], estimator: str = "auto", feedback: str = "estimated") -> dict[str, Result]:
+             seeds: Sequence[int], estimator: str = "auto", feedback: str = "estimated",
+             extend: bool = True) -> dict[str, Result]:
     """One batch: every (scenario, seed) column of ``case`` with ``controller``; ``feedback``
     "ideal" feeds the true states instead (benchmarks/mismatch_bounds.py: law or estimator?).
+    ``extend`` runs MDSC on past the case, to REST_TO after the step and SUSTAIN_TO on the sine,
+    for the valve's at-rest and sustained counts (NaN without it).
     """
     scen, params = [], {}
     rows = [(m, seed) for m in mismatches for seed in seeds]
@@ -143,8 +150,10 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
         for part in path.split("."):
             nominal = getattr(nominal, part)
         params[path] = [t.get(path, nominal) for t in truths]
-    rest = controller == "mdsc" and case.trajectory.startswith("step")
-    duration = max(case.duration, REST_TO) if rest else case.duration
+    mdsc = controller == "mdsc" and extend
+    rest = mdsc and case.trajectory.startswith("step")
+    sustain = mdsc and not rest
+    duration = max(case.duration, REST_TO if rest else SUSTAIN_TO) if mdsc else case.duration
     for _, seed in rows:
         scen.append(Scenario(controller=controller, plant="nonlinear", feedback=feedback,
                              trajectory=case.trajectory, duration=duration, seed=seed,
@@ -156,11 +165,10 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
     # switchings_per_s stays metrics.compute's: inside the evaluation window (the sine's 2nd
     # second), as `pneuservo paper` counts it, past the start-up transient
     m = compute(t[:n], *(res.data[k][:n] for k in ("x_ref", "x_true", "u")), case.eval_from, hyst).as_dict()
-    if rest:
-        valve = res.data["valve"][t >= REST_FROM - 1e-12]
-        m["rest_switchings_per_s"] = np.count_nonzero(np.diff(valve, axis=0), axis=0) / (REST_TO - REST_FROM)
-    else:
-        m["rest_switchings_per_s"] = np.full(len(rows), np.nan)
+    for name, on, t0, t1 in (("rest_switchings_per_s", rest, REST_FROM, REST_TO),
+                             ("sustained_switchings_per_s", sustain, SUSTAIN_FROM, SUSTAIN_TO)):
+        valve = res.data["valve"][t >= t0 - 1e-12]
+        m[name] = np.count_nonzero(np.diff(valve, axis=0), axis=0) / (t1 - t0) if on else np.full(len(rows), np.nan)
     out: dict[str, Result] = {}
     x0 = 0.5 * cfg.simulator.nonlinear.cylinder.stroke  # the nonlinear plant starts at mid stroke
     for j, mm in enumerate(mismatches):
@@ -262,6 +270,8 @@ def claims(results: dict[tuple[str, str, str], Result]) -> list[Claim]:
                       _vals(sm["rest_switchings_per_s"]), 1.0, "1/s"),
                 Claim(key, f"{who}, 1 Hz 50 mm sine: valve switchings per second (2nd second)",
                       _vals(nm["switchings_per_s"]), 10.0, "1/s"),
+                Claim(key, f"{who}, 1 Hz 50 mm sine: valve switchings per second ({SUSTAIN_FROM:g}-{SUSTAIN_TO:g} s)",
+                      _vals(nm["sustained_switchings_per_s"]), 10.0, "1/s"),
             ]
         ps, pn = results.get((key, step, "pid")), results.get((key, sine, "pid"))
         if ps is not None and pn is not None:

@@ -28,7 +28,7 @@ from test_service import Daemon
     ("controller.mdsc.k1=1e300", "controller.mdsc.k1: must be <= 1000000.0 1/s, got 1e+300"),
     ("controller.mdsc.k1=1e6", "controller.mdsc: breaks the stability condition k1 dt < 1"),
     ("controller.dsc.k3=1000", "controller.dsc: breaks the stability condition k3 dt < 1"),
-    ("controller.mdsc.k3=860", "(k3 + min(D_max/eps, lambda_D)) dt < 1"),
+    ("controller.mdsc.D_max=2000", "(k3 + D_max/eps) dt < 1"),
 ])
 def test_check_config_refuses_in_one_line(capsys, override, why):
     assert main(["check-config", "--set", override]) == 2

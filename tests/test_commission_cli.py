@@ -149,9 +149,8 @@ def test_the_gain_grid_starts_with_the_configured_gains_and_keeps_to_the_stabili
     grid = gains.candidates(mdsc, dt)
     assert grid[0] == {"k1": mdsc.k1, "k2": mdsc.k2, "k3": mdsc.k3}
     assert len(grid) == len({tuple(g.values()) for g in grid})
-    # k3 x1.4 with the robust term's slope on top breaks (k3 + min(D_max/eps, lambda_D)) dt < 1
-    # for a large enough D_max and lambda_D
-    wide = dataclasses.replace(mdsc, D_max=800.0 * mdsc.eps, lambda_D=800.0)
+    # k3 x1.4 with D_max/eps on top breaks (k3 + D_max/eps) dt < 1 for a large enough D_max
+    wide = dataclasses.replace(mdsc, D_max=800.0 * mdsc.eps)
     kept = gains.candidates(wide, dt)
     assert all(not unstable("mdsc", dataclasses.replace(wide, **g), dt) for g in kept)
     assert len(kept) < len(gains.FACTORS) ** 3

@@ -156,6 +156,29 @@ def test_D_grows_only_on_S3_beyond_its_dead_zone_and_leaks_inside_it():
     assert ctrl.D == pytest.approx(D + DT * 10.0 * ((5.0 - 2.0) - 0.1 * D), rel=1e-12)
 
 
+def test_the_layer_widens_with_D_and_D_learns_only_beyond_it():
+    """phi = max(eps, D^/lambda_D) (docs/control.md 4.6): inside the layer the robust term is a gain
+    of at most lambda_D on S3, and D^ grows only on |S3| beyond max(delta_D, D^/lambda_D), so an S3
+    that stays inside the layer D^ makes (a ring) only lets it leak."""
+    g = MDSCGains(gamma_D=10.0, eta_D=0.1, delta_D=1.0, eps=2.0, lambda_D=100.0, gamma_theta=(0.0, 0.0, 0.0),
+                  gamma_0=0.0, gamma_beta=0.0)
+    ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    ctrl.D = 600.0  # phi = 6 m/s^2
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 3.0, Reference(0.0)))
+    assert ctrl.phi == 6.0 and ctrl.sat == pytest.approx(0.5)  # D^ sat = 300 = lambda_D S3
+    assert ctrl.D == pytest.approx(600.0 - DT * 10.0 * 0.1 * 600.0, rel=1e-12)
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    D = ctrl.D
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 8.0, Reference(0.0)))
+    assert ctrl.sat == 1.0 and ctrl.D == pytest.approx(D + DT * 10.0 * ((8.0 - D / 100.0) - 0.1 * D), rel=1e-12)
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    ctrl.D = 150.0  # D^/lambda_D = 1.5 < eps: the layer is eps, the dead zone D^/lambda_D > delta_D
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 1.8, Reference(0.0)))
+    assert ctrl.phi == 2.0 and ctrl.sat == pytest.approx(0.9)
+    assert ctrl.D == pytest.approx(150.0 + DT * 10.0 * ((1.8 - 1.5) - 0.1 * 150.0), rel=1e-12)
+
+
 def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
     """Under an x3 that is the model's (the Kalman filter: Estimator.model_x3) beta^ holds."""
     ctrl = mdsc(MDSCGains(gamma_beta=1e-6, eta_beta=0.5, delta_D=0.0))
@@ -253,10 +276,14 @@ def test_registry_imports_a_law_only_when_chosen():
 
 
 def test_on_the_models_x3_D_adapts_as_eq_46_prints_it():
-    """adapt_beta off (the position-only estimate, whose x3 is the model's): no dead zone."""
+    """adapt_beta off (the position-only estimate, whose x3 is the model's): no dead zone, and the
+    fixed layer eps whatever D^ (docs/control.md 4.6)."""
     g = MDSCGains(gamma_D=10.0, eta_D=0.1, delta_D=2.0, gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, gamma_beta=0.0)
     ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
     ctrl.adapt_beta = False
     ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
     ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 1.5, Reference(0.0)))
     assert ctrl.S3 == pytest.approx(1.5) and ctrl.D == pytest.approx(DT * 10.0 * 1.5, rel=1e-12)
+    ctrl.D = 1000.0  # D^/lambda_D = 6.7 > eps: a measured x3's layer would be 6.7 m/s^2 wide
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 1.0, Reference(0.0)))
+    assert ctrl.phi == g.eps and ctrl.sat == pytest.approx(1.0 / g.eps)

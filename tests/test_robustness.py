@@ -29,7 +29,8 @@ def test_every_scenario_changes_the_simulated_truth_only():
 
 def result(**metrics) -> rb.Result:
     base = {k: np.array([0.0, 0.0]) for k in ("overshoot", "settling_time", "steady_state_error", "rms_error",
-                                              "switchings_per_s", "rest_switchings_per_s")}
+                                              "switchings_per_s", "rest_switchings_per_s",
+                                              "sustained_switchings_per_s")}
     base.update({k: np.asarray(v, float) for k, v in metrics.items()})
     return rb.Result(base, [[], []], {})
 
@@ -132,6 +133,29 @@ def test_the_rest_window_is_3_s_of_the_valve_and_leaves_the_step_figures_as_a_1_
                      record=("valve",))
     valve = long.data["valve"][long.t >= rb.REST_FROM, 0]
     assert got.metrics["rest_switchings_per_s"][0] == np.count_nonzero(np.diff(valve)) / (rb.REST_TO - rb.REST_FROM)
+
+
+def test_the_sine_runs_on_for_the_sustained_count_and_keeps_its_2nd_second_figures():
+    """MDSC's sine goes on to SUSTAIN_TO; the switchings from SUSTAIN_FROM are the valve's own, and the
+    RMS and 2nd-second count stay those of the 2 s case. PID's runs are not extended."""
+    from pneuservo import batch
+    from pneuservo.sim import Scenario
+
+    cfg = config.load()
+    _, sine = rb.cases()
+    assert rb.SUSTAIN_TO - rb.SUSTAIN_FROM >= 10.0 and rb.SUSTAIN_FROM >= 10.0
+    got = rb.run_case(cfg, [rb.scenario("nominal")], sine, "mdsc", [1])["nominal"].metrics
+    long = batch.run(cfg, [Scenario(controller="mdsc", plant="nonlinear", trajectory=sine.trajectory,
+                                    duration=rb.SUSTAIN_TO, seed=1)], record=("x_ref", "x_true", "u", "valve"))
+    valve = long.data["valve"][long.t >= rb.SUSTAIN_FROM, 0]
+    assert got["sustained_switchings_per_s"][0] == np.count_nonzero(np.diff(valve)) / (rb.SUSTAIN_TO - rb.SUSTAIN_FROM)
+    plain = batch.run(cfg, [Scenario(controller="mdsc", plant="nonlinear", trajectory=sine.trajectory,
+                                     duration=sine.duration, seed=1)], record=("x_ref", "x_true", "u")).metrics(sine.eval_from)
+    for name in ("rms_error", "switchings_per_s"):
+        assert got[name][0] == pytest.approx(getattr(plain, name)[0], rel=1e-12, abs=1e-15), name
+    assert got["sustained_switchings_per_s"][0] <= 10  # the valve lasts (was 100 from 15 s on, control.md 4.6)
+    pid = rb.run_case(cfg, [rb.scenario("nominal")], sine, "pid", [1])["nominal"].metrics
+    assert np.isnan(pid["sustained_switchings_per_s"][0])
 
 
 def test_the_estimate_that_learns_the_mass_meets_the_mass_half_floors():

@@ -162,7 +162,8 @@ class MDSCBatch(DSCBatch):
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
-        self.sat = np.clip(self.S3 / np.maximum(self.eps, self.D / self.lambda_D), -1.0, 1.0)  # MDSC.law's phi
+        phi = np.maximum(self.eps, self.D / self.lambda_D) if self.adapt_beta else self.eps  # MDSC.law's
+        self.sat = np.clip(self.S3 / phi, -1.0, 1.0)
         self.ubar = (-self.k3 * self.S3 - (self.th1 * (x1 + self.origin) + self.th2 * x2 + self.th3 * x3) - self.d0
                      + self.x3d_dot - self.D * self.sat)
         self.u_raw = self.beta * self.ubar  # eq 41
@@ -187,8 +188,8 @@ class MDSCBatch(DSCBatch):
         self.th2 = np.where(ok, self.th2 + d2, self.th2)
         self.th3 = np.where(ok, self.th3 + d3, self.th3)
         self.d0 = np.where(ok, np.clip(self.d0 + dd0, -self.d0_max, self.d0_max), self.d0)
-        dead = self.delta_D if self.adapt_beta else 0.0  # MDSC.adapt: the dead zone on a measured x3 only
-        dead = np.maximum(dead, self.D / self.lambda_D)  # and the layer D^ makes
+        # MDSC.adapt: on a measured x3 only, the noise's dead zone and the layer D^ makes
+        dead = np.maximum(self.delta_D, self.D / self.lambda_D) if self.adapt_beta else 0.0
         dD = self.gamma_D * (np.maximum(np.abs(S3) - dead, 0.0) - self.eta_D * self.D) * dt
         self.D = np.where(over * self.beta * -dD * self.sat <= 0.0,
                           np.maximum(0.0, np.minimum(self.D_max, self.D + dD)), self.D)

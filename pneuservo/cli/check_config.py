@@ -2,7 +2,7 @@
 
 Exits non-zero on an invalid file, with one line naming the file, the key and the reason:
 gains that break a stability condition checkable at the loop period (k_i dt < 1, and
-(k3 + min(D_max/eps, lambda_D)) dt < 1 for MDSC) are refused unless forced (--force, or controller.force:
+(k3 + D_max/eps) dt < 1 for MDSC) are refused unless forced (--force, or controller.force:
 true in the file), and then reported on stderr as a warning. The Lyapunov conditions of
 the paper are sufficient and conservative: reported, never enforced.
 """

@@ -70,7 +70,8 @@ def write_report(out: Path, doc: dict, truths: dict[str, dict]) -> None:
              "unless it says median. Errors are against the true position. \"Supervisor fault\": the daemon's "
              "supervisor, replayed on every cycle of the run, raised a fault. Valve switchings at rest: from "
              f"t = {rb.REST_FROM:g} s to {rb.REST_TO:g} s of MDSC's step run (the step is at 0.1 s; the step's "
-             "own figures are those of its first 1.5 s).", "",
+             "own figures are those of its first 1.5 s). Sustained switchings: from "
+             f"t = {rb.SUSTAIN_FROM:g} s to {rb.SUSTAIN_TO:g} s of MDSC's sine, run on past its 2 s.", "",
              f"**{sum(e['pass'] for e in scen.values())}/{len(scen)} scenarios pass every claim; "
              f"{len(failed)} claims fail.**", "",
              "| scenario | truth | claims passed | faults |", "|---|---|---|---|"]

@@ -41,7 +41,7 @@ import numpy as np
 
 from pneuservo import batch, paper
 from pneuservo.config.schema import Config
-from pneuservo.model import Coefficients, lyapunov_conditions, robust_slope
+from pneuservo.model import Coefficients, lyapunov_conditions
 from pneuservo.sim import Scenario, replace_path
 
 ORDER = ("mdsc", "dsc", "pid")  # the claims' dependencies; see the module docstring
@@ -267,12 +267,11 @@ def with_gains(cfg: Config, kind: str, gains) -> Config:
 
 
 def _valid(kind: str, gains, cfg: Config) -> bool:
-    """Constraints the search must keep: taus of at least two periods; MDSC's
-    (k3 + min(D_max/eps, lambda_D)) dt < 0.95."""
+    """Constraints the search must keep: taus of at least two periods; MDSC's (k3 + D_max/eps) dt < 1."""
     dt = cfg.loop.period
     if kind in ("dsc", "mdsc") and min(gains.tau2, gains.tau3) < 2 * dt:
         return False
-    if kind == "mdsc" and (gains.k3 + robust_slope(gains)) * dt >= 0.95:
+    if kind == "mdsc" and (gains.k3 + gains.D_max / gains.eps) * dt >= 0.95:
         return False
     return True
 

@@ -72,12 +72,15 @@ class MDSCGains(DSCGains):
     load estimate, and it limit-cycled after a re-enable elsewhere. th2^ and th3^ do not
     adapt by default: on a sine they trade against beta^ and
     made the K1 -40 % case worse (0.38 -> 0.81 mm RMS at gamma_theta[1] = 100).
-    D^ sat(S3/phi) adds up to min(D_max/eps, lambda_D) to k3 near S3 = 0: keep that sum times dt
-    below 1 (here 0.3 at 1 kHz), or the S3 loop overshoots within one period.
+    D^ sat(S3/phi) adds up to D_max/eps to k3 near S3 = 0 on the position-only estimate's fixed
+    layer (min(D_max/eps, lambda_D) on a measured x3): keep (k3 + D_max/eps) dt below 1 (here 0.9
+    at 1 kHz), or the S3 loop overshoots within one period after a fallback.
     lambda_D = 150 /s and eta_D = 1e-3 (was a fixed layer eps and 2.5e-4; docs/control.md 4.6):
     over 30 s of the 1 Hz 50 mm sine (seeds 0-3, worst) the valve switched 105 times a second from
     15 s on, and the 20 mm sine about 250 mm 135; with the widening layer 2 and 6, at 0.23 and 0.27
-    mm RMS. `python -m benchmarks.valve_life` measures it.
+    mm RMS. `python -m benchmarks.valve_life` measures it. On the model's x3 (the position-only
+    estimate) the layer stays eps, as the dead zone stays off: that loop leans on D^'s gain at rest
+    (with the widening layer its 50 mm step hunted across the hold band, 0.135 mm on seed 3).
     D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
     docs/control.md 4.5): as eq 46 prints it, S3's noise alone held D^ at D_max in every run,
     and that gain carried the x3 error across the valve's band at each reversal of a sine.
@@ -179,7 +182,8 @@ class MDSC(DSC):
     def law(self, x1: float, x2: float, x3: float) -> float:
         """ubar (control.md section 4) and u = beta^ ubar (eq 41), before saturation."""
         g = self.gains
-        self.phi = max(g.eps, self.D / g.lambda_D)  # the layer D^ widens (control.md 4.6)
+        # the layer D^ widens (control.md 4.6); on the model's x3 (adapt_beta off) the fixed eps
+        self.phi = max(g.eps, self.D / g.lambda_D) if self.adapt_beta else g.eps
         s = self.S3 / self.phi
         self.sat = -1.0 if s < -1.0 else 1.0 if s > 1.0 else s
         self.ubar = (-g.k3 * self.S3 - (self.th1 * (x1 + self.origin) + self.th2 * x2 + self.th3 * x3) - self.d0
@@ -216,9 +220,9 @@ class MDSC(DSC):
         # eq 46 on |S3| beyond the dead zone delta_D (control.md 4.5): the noise of a measured x3
         # is no bound to learn (on the model's x3, adapt_beta off, none); and beyond the layer
         # D^/lambda_D that D^ itself makes (4.6), which a ring inside it cannot pump
-        dead = g.delta_D if self.adapt_beta else 0.0
         layer = self.D / g.lambda_D
-        excess = abs(S3) - (layer if layer > dead else dead)
+        dead = (layer if layer > g.delta_D else g.delta_D) if self.adapt_beta else 0.0
+        excess = abs(S3) - dead
         dD = g.gamma_D * ((excess if excess > 0.0 else 0.0) - g.eta_D * self.D) * dt
         if over * self.beta * -dD * self.sat <= 0.0:
             self.D = max(0.0, min(g.D_max, self.D + dD))
