@@ -125,7 +125,7 @@ def test_run_ends_with_a_summary_and_strict_json(tmp_path):
     block = res.stderr.splitlines()[-6:]
     assert block[0] == "pneuservo run: stopped after 2.0 s (duration), drive disabled"
     assert re.fullmatch(r"  tracking while enabled \(2\.0 s\): RMS error [0-9.]+ mm, max [0-9.]+ mm", block[1])
-    assert re.fullmatch(r"  valve: \d+ switchings, [0-9.e+-]+ a second", block[2])
+    assert re.fullmatch(r"  valve: \d+ switchings, [0-9.e+-]+ a second enabled", block[2])
     assert re.fullmatch(r"  loop: \d+ cycles, \d+ overruns, wake latency p99 \d+ us", block[3])
     assert block[4:] == ["  faults: none", "  recording: recordings/run.npy (created recordings)"]
     assert (tmp_path / "recordings" / "run.npy").exists()

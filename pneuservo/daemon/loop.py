@@ -458,7 +458,7 @@ def _stop(loop: Loop, flags: Flags, cpu: float) -> dict:
                      **loop.rig.stats, "refused": loop.rig.refusals()},
              "faults": [_fault_dict(f) for f in loop.drive.faults], "ipc": loop.ipc.counters(),
              "loop": loop.stats.summary(), **({"loop_cpu": loop.cpu_stats.summary()} if loop.cpu_stats else {}),
-             "tracking": loop.figures.as_dict(t, loop.out.valve_switchings if loop.out is not None else 0)}
+             "tracking": loop.figures.as_dict(loop.out.valve_switchings if loop.out is not None else 0)}
     loop._send_faults()  # those of the last 100 ms, before the service hears we stopped
     loop.ipc.event("stopped", **final)
     return final

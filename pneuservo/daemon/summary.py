@@ -40,12 +40,15 @@ class RunFigures:
             if abs(error) > self.max:
                 self.max = abs(error)
 
-    def as_dict(self, duration: float, valve_switchings: int) -> dict:
-        return {"enabled_time": self.n * self.period,
+    def as_dict(self, valve_switchings: int) -> dict:
+        """The valve's rate is per second enabled, as the tracking figures (the valve holds still
+        while disabled: over the whole run, an hour disabled would hide any chatter)."""
+        enabled = self.n * self.period
+        return {"enabled_time": enabled,
                 "rms_error": math.sqrt(self.sq / self.n) if self.n else None,
                 "max_error": self.max if self.n else None,
                 "valve_switches": valve_switchings,
-                "valve_switches_per_s": valve_switchings / duration if duration > 0 else None}
+                "valve_switches_per_s": valve_switchings / enabled if enabled > 0 else None}
 
 
 def human(final: dict) -> str:
@@ -78,7 +81,7 @@ def _valve(f: dict) -> str | None:
     tr = f.get("tracking")
     if not tr or tr.get("valve_switches_per_s") is None:
         return None
-    return f"  valve: {tr['valve_switches']} switchings, {tr['valve_switches_per_s']:.2g} a second"
+    return f"  valve: {tr['valve_switches']} switchings, {tr['valve_switches_per_s']:.3g} a second enabled"
 
 
 @line
