@@ -15,8 +15,9 @@ The comparison runs each controller once on the base commit (a temporary git wor
 PYTHONPATH naming it) and once on this tree, in child processes, and compares every
 telemetry field that is not a timing (the measured position, the estimates x1..x3, the
 reference, the command u and the applied voltage and valve, MDSC's estimates, the state,
-the fault) as float64 bits. Exit 0 if every record is identical, 1 if not (the first
-difference is printed). With --repeats N it also runs each side N times more, alternating,
+the fault, the mass scale s) as float64 bits; a field only one side records (added or
+removed between the commits) is skipped, and the report line names it. Exit 0 if every
+record is identical, 1 if not (the first difference is printed). With --repeats N it also runs each side N times more, alternating,
 and prints per controller the median over the runs of each phase's median compute time [us]
 (Loop.run's own: read, control and write from the telemetry per cycle, the others LoopStats'
 p50; warm, since simulated time never sleeps), base -> new and the ratio.
@@ -96,12 +97,21 @@ def _means(runs: list[dict]) -> dict[str, float]:
     return {k: statistics.median(r[k] for r in runs) for k in runs[0]}
 
 
+def one_sided(a: np.ndarray, b: np.ndarray) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The fields only a records and those only b does: one the commits between them added or
+    removed, which has nothing to be compared with."""
+    na, nb = a.dtype.names, b.dtype.names
+    return tuple(n for n in na if n not in nb), tuple(n for n in nb if n not in na)
+
+
 def compare(a: np.ndarray, b: np.ndarray) -> str:
-    """'' if every output field of every record has the same float64 bits, else the first difference."""
+    """'' if every output field both record has the same float64 bits in every record, else the
+    first difference (a field only one side has is skipped: one_sided)."""
     if a.shape != b.shape:
         return f"{a.shape[0]} records against {b.shape[0]}"
+    skip = set(sum(one_sided(a, b), ()))
     for name in a.dtype.names:
-        if name in TIMINGS or name == "seq":
+        if name in TIMINGS or name == "seq" or name in skip:
             continue
         diff = np.flatnonzero(a[name].view(np.uint64) != b[name].view(np.uint64))
         if diff.size:
@@ -146,8 +156,12 @@ def main(argv: list[str] | None = None) -> int:
                             times[side].append(json.loads(out.with_suffix(".json").read_text()))
                 why = compare(rec["base"], rec["new"])
                 bad += bool(why)
+                only = [f"{', '.join(names)} only {where}"
+                        for names, where in zip(one_sided(rec["base"], rec["new"]), ("on the base", "in this tree"))
+                        if names]
                 print(f"{kind}: {rec['new'].size} records, "
-                      + (f"DIFFERENT: {why}" if why else "every output identical to the last bit"))
+                      + (f"DIFFERENT: {why}" if why else "every output identical to the last bit")
+                      + (f" ({'; '.join(only)}: not compared)" if only else ""))
                 if args.repeats:
                     b, n = _means(times["base"]), _means(times["new"])
                     print("  median compute [us], median of " f"{args.repeats} runs each, base -> new (ratio): "

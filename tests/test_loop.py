@@ -92,3 +92,23 @@ def test_the_outputs_comparison_sees_one_ulp(harness):
     assert compare(a, b) == ""
     b["u"][100] = np.nextafter(b["u"][100], np.inf)
     assert compare(a, b).startswith("u differs in 1 of")
+
+
+def test_the_outputs_comparison_skips_a_field_only_one_side_records():
+    """A field the change adds (or removes) has nothing to be compared with: the rest still is."""
+    from numpy.lib import recfunctions as rfn
+
+    from loop_inproc import compare, one_sided
+
+    h = Harness(0.2, "controller.kind=mdsc")
+    try:
+        h.run()
+        a = h.records()
+    finally:
+        h.close()
+    b = rfn.drop_fields(a, "D", usemask=False)
+    assert one_sided(a, b) == (("D",), ()) and one_sided(b, a) == ((), ("D",))
+    assert compare(a, b) == "" and compare(b, a) == ""
+    b["u"][100] = np.nextafter(b["u"][100], np.inf)
+    assert compare(a, b).startswith("u differs in 1 of")
+
