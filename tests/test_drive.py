@@ -583,16 +583,22 @@ def test_a_failed_pressure_sensor_falls_back_to_position_only_and_keeps_control(
 
 
 def test_pressures_back_after_a_fallback_are_used_again_at_the_next_enable(bench):
+    """... and the mass scale s (telemetry and status) is NaN while position-only: the pressure
+    estimate no longer runs, so nothing measures it."""
     b = bench().enabled()
+    d = b.drive
+    assert d.out.s == d.estimator.s == d.status()["s"] and math.isfinite(d.out.s)
     b.inject(InjectKind.RANGE, PRESSURES, duration=0.05)
     b.run(100)
-    assert b.drive.estimator.fallen and F.PRESSURE_FALLBACK in b.drive.supervisor.active
+    assert d.estimator.fallen and F.PRESSURE_FALLBACK in d.supervisor.active
     b.run(100)
-    assert b.drive.estimator.fallen  # latched while enabled: no flapping between estimators
+    assert d.estimator.fallen  # latched while enabled: no flapping between estimators
+    assert math.isnan(d.out.s) and math.isnan(d.status()["s"]) and d.estimator.s == 1.0  # held, unmeasured
     b.cmd("disable")
     b.cmd("enable")
     b.run(100)
-    assert not b.drive.estimator.fallen and F.PRESSURE_FALLBACK not in b.drive.supervisor.active
+    assert not d.estimator.fallen and F.PRESSURE_FALLBACK not in d.supervisor.active
+    assert d.out.s == d.estimator.s == d.status()["s"]  # measured again
 
 
 def test_position_only_mdsc_keeps_control_with_the_bus_extra_period_of_delay(bench):

@@ -4,6 +4,7 @@ it, without the service process, in simulated time): the per-cycle path's figure
 from __future__ import annotations
 
 import gc
+import math
 import sys
 
 import numpy as np
@@ -112,3 +113,38 @@ def test_the_outputs_comparison_skips_a_field_only_one_side_records():
     b["u"][100] = np.nextafter(b["u"][100], np.inf)
     assert compare(a, b).startswith("u differs in 1 of")
 
+
+def records_of(*sets: str) -> tuple[np.ndarray, object]:
+    h = Harness(1.0, "controller.kind=mdsc", *sets)
+    try:
+        h.run()
+        return h.records(), h.loop.drive
+    finally:
+        h.close()
+
+
+def test_the_record_s_is_the_pressure_estimate_s_of_each_cycle():
+    """The mass scale s in every record is the one the pressure estimate reached in that cycle:
+    the estimator replayed on the record's own inputs (the position, the u applied the cycle
+    before, the pressures) from the enable on gives x1 and s bit for bit."""
+    from pneuservo.estimator import PressureEstimator
+
+    rec, drive = records_of()
+    k0 = int(np.flatnonzero(rec["state"] == 2)[0])  # the enable runs after cycle k0 - 1's record
+    assert k0 >= 1 and np.unique(rec["s"][k0:]).size > 100  # s learns along the sine
+    est = PressureEstimator.from_config(drive.cfg)
+    est.reset(rec["x"][k0 - 1], 0.0)  # as the enable: at the measured position
+    x1, s = np.empty(rec.size - k0), np.empty(rec.size - k0)
+    for i, k in enumerate(range(k0, rec.size)):
+        x1[i] = est.update(drive.dt, rec["x"][k], rec["u"][k - 1], rec["p1"][k], rec["p2"][k])[0]
+        s[i] = est.s
+    assert np.array_equal(x1, rec["x1"][k0:]) and np.array_equal(s, rec["s"][k0:])
+    assert rec["s"][-1] == drive.estimator.s == drive.status()["s"]
+    est_now = drive.controller.estimates()  # MDSC's, in the same record
+    assert {k: rec[k][-1] for k in est_now} == est_now
+
+
+def test_the_record_s_is_nan_with_the_position_only_estimate():
+    rec, drive = records_of("estimator.kind=kalman")
+    assert np.isnan(rec["s"]).all() and math.isnan(drive.status()["s"])
+    assert np.isfinite(rec["beta"]).all()  # MDSC's estimates are there: only s has no source

@@ -36,7 +36,7 @@ def recording(tmp_path_factory):
             ring.push(d["t"][k], x0 + d["x_ref"][k], x0 + d["x"][k], x0 + d["x1_fb"][k], d["x2_fb"][k],
                       d["x3_fb"][k], u, regulator.voltage(valve.set_pressure(u, v)), float(v),
                       d["p1"][k], d["p2"][k], 2.0, 0.0, 1.5e-3 if late else 2e-5 + 1e-6 * math.sin(k),
-                      4e-5, 1.1e-4, 3e-5, float(overruns), *[math.nan] * 6, 0.0)
+                      4e-5, 1.1e-4, 3e-5, float(overruns), *[math.nan] * 7, 0.0)  # th1..D, s, valve_switchings
             if k % 300 == 0:
                 writer.poll()
         writer.close()

@@ -108,6 +108,7 @@ class DriveOutput:
     d0: float = math.nan
     beta: float = math.nan
     D: float = math.nan
+    s: float = math.nan  # the pressure estimate's mass scale m_model/m_true (Drive.mass_scale)
 
 
 class Drive:
@@ -123,8 +124,9 @@ class Drive:
 
         self.cfg, self.dt, self.rig = cfg, dt, rig
         self.estimator = make_estimator(cfg)
+        self._scaled: PressureFallback | None = None  # the estimator that measures s, if one does
         if isinstance(self.estimator, PressureEstimator):  # position-only beside it (pneuservo.fallback)
-            self.estimator = PressureFallback(self.estimator, KalmanEstimator.from_config(cfg))
+            self.estimator = self._scaled = PressureFallback(self.estimator, KalmanEstimator.from_config(cfg))
         self.controllers = {k: make_controller(cfg, k, dt) for k in REGISTRY}
         self.kind = cfg.controller.kind
         self.controller = self.controllers[self.kind]
@@ -261,6 +263,7 @@ class Drive:
             o.th1, o.th2, o.th3, o.d0, o.beta, o.D = c.th1, c.th2, c.th3, c.d0, c.beta, c.D
         else:
             o.th1 = o.th2 = o.th3 = o.d0 = o.beta = o.D = math.nan
+        o.s = self.mass_scale
 
     def _motion_done(self) -> bool:
         g = self.gen
@@ -417,8 +420,12 @@ class Drive:
 
     @property
     def mass_scale(self) -> float:
-        """The pressure estimate's s = m_model/m_true (NaN for an estimator without one): status."""
-        return getattr(self.estimator, "s", math.nan)
+        """The pressure estimate's s = m_model/m_true: status and telemetry. NaN while nothing
+        measures it: an estimator without one (Kalman, Levant), or after the position-only
+        fallback, where the pressure estimate no longer runs and its s stands at the 1 the
+        hand-over's reset left (until enable or reset-fault tries the pressures again)."""
+        e = self._scaled
+        return math.nan if e is None or e.fallen else e.s
 
     def _follow_estimator(self) -> None:
         """What depends on whether x3 is measured or the model's: MDSC's beta^ adapts only on a

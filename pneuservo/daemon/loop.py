@@ -205,7 +205,7 @@ class Loop:
                 push(t, out.x_ref, sample.x, out.x1, out.x2, out.x3, out.u if out.active else 0.0,
                      rig.last_voltage, float(rig.last_valve), sample.p1, sample.p2, state_code, float(out.fault),
                      timer.latency * 1e-9, (c1 - c0) * 1e-9, (c2 - c1) * 1e-9, (c3 - c2) * 1e-9,
-                     float(timer.overruns), out.th1, out.th2, out.th3, out.d0, out.beta, out.D,
+                     float(timer.overruns), out.th1, out.th2, out.th3, out.d0, out.beta, out.D, out.s,
                      float(out.valve_switchings))
             c4 = clock()
             for req_id, cmd in poll(MAX_COMMANDS):
@@ -268,7 +268,7 @@ class Loop:
             return
         self.telemetry.push(t, out.x_ref, s.x, out.x1, out.x2, out.x3, 0.0, self.rig.last_voltage, float(self.rig.last_valve), s.p1,
                             s.p2, STATE_CODES[self.drive.state], float(out.fault), 0.0, 0.0, 0.0, 0.0,
-                            float(self.timer.overruns), out.th1, out.th2, out.th3, out.d0, out.beta, out.D,
+                            float(self.timer.overruns), out.th1, out.th2, out.th3, out.d0, out.beta, out.D, out.s,
                             float(out.valve_switchings))
 
     def _command(self, t: float, req_id: int, cmd: Command, reply) -> None:

@@ -63,7 +63,7 @@ DRIVE: tuple[tuple[str, Getter, str], ...] = (
     ("d0", "out.d0", NUM),
     ("beta", "out.beta", NUM),
     ("D", "out.D", NUM),
-    ("s", "mass_scale", NUM),  # the pressure estimate's mass scale (docs/control.md section 5; NaN without it)
+    ("s", "mass_scale", NUM),  # the pressure estimate's mass scale (docs/control.md section 5; NaN while unmeasured)
     # the control path's valve (pneuservo.actuation): +1 A, -1 B; switchings since start-up
     ("valve", "out.valve", INT),
     ("valve_switchings", "out.valve_switchings", INT),

@@ -36,8 +36,10 @@ from pneuservo.config.typed import Invalid, spec
 
 FIELDS = ("t", "x_ref", "x", "x1", "x2", "x3", "u", "voltage", "valve", "p1", "p2", "state", "fault",
           "wake_latency", "t_read", "t_control", "t_write", "overruns",
-          "th1", "th2", "th3", "d0", "beta", "D", "valve_switchings")  # float64 each, SI, times in s
-# th1..D: MDSC's estimates (NaN under another law); valve_switchings: the count since start-up.
+          "th1", "th2", "th3", "d0", "beta", "D", "s", "valve_switchings")  # float64 each, SI, times in s
+# th1..D: MDSC's estimates (NaN under another law); s: the pressure estimate's mass scale
+# m_model/m_true (NaN where nothing measures it: Drive.mass_scale); valve_switchings: the count
+# since start-up.
 
 # seq is the record's index since the ring was created: gaps in it are lost records.
 RECORD = np.dtype([("seq", "<i8")] + [(name, "<f8") for name in FIELDS])
@@ -46,7 +48,7 @@ UNITS = {"t": "s", "x_ref": "m", "x": "m", "x1": "m", "x2": "m/s", "x3": "m/s^2"
          "voltage": "V", "valve": "", "p1": "Pa", "p2": "Pa", "state": "", "fault": "",
          "wake_latency": "s", "t_read": "s", "t_control": "s", "t_write": "s", "overruns": "",
          "th1": "1/s^3", "th2": "1/s^2", "th3": "1/s", "d0": "m/s^3", "beta": "Pa s^3/m", "D": "m/s^3",
-         "valve_switchings": ""}
+         "s": "1", "valve_switchings": ""}
 
 _MAGIC = b"PNSVTEL\x01"
 _LAYOUT = zlib.crc32(",".join(FIELDS).encode())  # a reader built for other FIELDS refuses the ring
