@@ -1,9 +1,11 @@
-"""MDSC's robust term D^ sat(S3/eps): eq 46 as printed against its dead zone (docs/control.md 4.5).
+"""MDSC's robust term: eq 46 as printed, its dead zone and its widening layer (docs/control.md 4.5-4.6).
 
-    python -m benchmarks.robust_term [--seeds 8] [--out FILE.md]     # about 2 minutes
+    python -m benchmarks.robust_term [--seeds 8] [--out FILE.md]     # about 4 minutes
 
-Two forms of D^' = g_D ((|S3| - delta_D)+ - eta_D D^) side by side, in the same run:
-delta_D = 0 (eq 46 as printed: any S3, noise included, pumps D^) and the shipped dead zone.
+Three forms of the robust term side by side, in the same run: eq 46 as printed (D^ sat(S3/eps),
+D^' = g_D (|S3| - eta_D D^): any S3, noise included, pumps D^), the dead zone delta_D of 4.5 with
+that fixed layer, and the shipped law of 4.6 (the layer max(eps, D^/lambda_D), D^ learning beyond
+it, eta_D 1e-3). The first two keep 4.5's eta_D = 2.5e-4.
 For each, `pneuservo robustness`'s step and sine (MDSC, nonlinear plant, estimated states,
 pneuservo.robustness.run_case) on the scenarios where the valve switched most on the sine, worst
 over the seeds; then the delay margin: the nominal plant with the sensors' readings 0-3 periods
@@ -28,7 +30,9 @@ from pneuservo import sim
 
 SCENARIOS = ("nominal", "Kv_x0.5", "regulator_60ms", "position_noise")
 DELAYS = (0, 1, 2, 3)  # periods of extra sensor delay
-FORMS = (("eq 46 as printed (delta_D = 0)", ("controller.mdsc.delta_D=0",)), ("dead zone (shipped)", ()))
+FIXED = ("controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4")  # the layer stays eps
+FORMS = (("eq 46 as printed (delta_D = 0)", ("controller.mdsc.delta_D=0", *FIXED)), ("dead zone (4.5)", FIXED),
+         ("widening layer (shipped)", ()))
 
 
 def _delay(n: int) -> rb.Mismatch:
@@ -58,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(range(args.seeds))
     step, sine = rb.cases()
     t0 = time.time()
-    lines = [f"# D^: eq 46 as printed against the dead zone (seeds 0-{seeds[-1]}, worst seed)", "",
+    lines = [f"# The robust term: eq 46 as printed, its dead zone, the widening layer (seeds 0-{seeds[-1]}, worst seed)", "",
              "| form | scenario | step sse [mm] | at rest [1/s] | sine RMS [mm] | sine switchings [1/s] | "
              "D^ end of sine, seed 0 |", "|---|---|---|---|---|---|---|"]
     for name, over in FORMS:

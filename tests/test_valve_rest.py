@@ -79,21 +79,20 @@ def test_the_daemon_holds_the_valve_at_rest_after_a_step(tmp_path):
     assert tracking["valve_switches"] <= 60  # measured 22, the move's; the relay (control.md 1) made hundreds
 
 
-def test_with_10_um_noise_D_hats_dead_zone_keeps_the_sine_s_reversals_from_chattering():
-    """docs/control.md 4.5: eq 46 as printed (delta_D = 0) lets S3's noise hold D^ at D_max, and
-    the gain D^/eps carries the x3 error across the valve's band at each reversal (72 a second
-    worst of seeds 0-7); the dead zone keeps D^ off it (12). Same run, both forms, seeds 0-3
-    (measured 70 -> 32 switchings in all)."""
+def test_with_10_um_noise_D_hats_dead_zones_keep_the_sine_s_reversals_from_chattering():
+    """docs/control.md 4.5-4.6: eq 46 as printed (delta_D = 0, the fixed layer eps) lets S3's noise
+    hold D^ high, and the gain D^/eps carries the x3 error across the valve's band at each reversal
+    (38 a second worst of seeds 0-7); the dead zones and the widening layer keep D^ off it (4).
+    Same run, both forms, seeds 0-3, the sine's 2nd second."""
     from pneuservo import robustness as rb
 
     cfg = load()
     _, sine = rb.cases()
     noise = rb.scenario("position_noise")
-    per = {}
-    for delta in (0.0, cfg.controller.mdsc.delta_D):
-        c = load(None, [f"controller.mdsc.delta_D={delta}"])
-        per[delta] = rb.run_case(c, [noise], sine, "mdsc", (0, 1, 2, 3))["position_noise"].metrics
-    printed, dead = per[0.0]["switchings_per_s"], per[cfg.controller.mdsc.delta_D]["switchings_per_s"]
-    assert cfg.controller.mdsc.delta_D > 0.0
-    assert dead.max() <= 12 and dead.sum() <= 0.6 * printed.sum(), (printed, dead)
-    assert per[cfg.controller.mdsc.delta_D]["rms_error"].max() < 0.3e-3  # the nominal tracking floor holds
+    printed = load(None, ["controller.mdsc.delta_D=0", "controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4"])
+    per = {name: rb.run_case(c, [noise], sine, "mdsc", (0, 1, 2, 3), extend=False)["position_noise"].metrics
+           for name, c in (("printed", printed), ("shipped", cfg))}
+    assert cfg.controller.mdsc.delta_D > 0.0 and cfg.controller.mdsc.lambda_D < 1e3
+    p, s = per["printed"]["switchings_per_s"], per["shipped"]["switchings_per_s"]
+    assert s.max() <= 10 and s.sum() <= 0.6 * p.sum(), (p, s)
+    assert per["shipped"]["rms_error"].max() < 0.3e-3  # the nominal tracking floor holds

@@ -84,9 +84,10 @@ class MDSCGains(DSCGains):
     D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
     docs/control.md 4.5): as eq 46 prints it, S3's noise alone held D^ at D_max in every run,
     and that gain carried the x3 error across the valve's band at each reversal of a sine.
-    `python -m benchmarks.robust_term` (seeds 0-7, worst, 1 Hz 50 mm sine): switchings a
-    second nominal 6 -> 4, regulator lag 60 ms 38 -> 10, 10 um noise 72 -> 12; RMS 0.17 ->
-    0.19 mm, 0.23 -> 0.28 mm, 0.21 -> 0.19 mm. delta_D = 1.5 or 2 cut the switchings further
+    `python -m benchmarks.robust_term` (seeds 0-7, worst, the 1 Hz 50 mm sine's 2nd second; eq 46
+    as printed -> this dead zone -> with the widening layer below): switchings a second nominal
+    6 -> 4 -> 2, regulator lag 60 ms 36 -> 10 -> 8, 10 um noise 38 -> 12 -> 4; RMS 0.18 -> 0.19 ->
+    0.22 mm, 0.24 -> 0.28 -> 0.57 mm, 0.20 -> 0.19 -> 0.24 mm. delta_D = 1.5 or 2 cut the switchings further
     but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the model's x3
     (adapt_beta off: the position-only estimate) D^ adapts as eq 46 prints it.
 
