@@ -30,7 +30,8 @@ from pneuservo import sim
 
 SCENARIOS = ("nominal", "Kv_x0.5", "regulator_60ms", "position_noise")
 DELAYS = (0, 1, 2, 3)  # periods of extra sensor delay
-FIXED = ("controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4")  # the layer stays eps
+FIXED = ("controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4",  # the layer stays eps
+         "controller.mdsc.beta_dead_zone=false")
 FORMS = (("eq 46 as printed (delta_D = 0)", ("controller.mdsc.delta_D=0", *FIXED)), ("dead zone (4.5)", FIXED),
          ("widening layer (shipped)", ()))
 

@@ -179,6 +179,28 @@ def test_the_layer_widens_with_D_and_D_learns_only_beyond_it():
     assert ctrl.D == pytest.approx(150.0 + DT * 10.0 * ((1.8 - 1.5) - 0.1 * 150.0), rel=1e-12)
 
 
+def test_beta_learns_only_beyond_the_same_dead_zone_and_leaks_inside_it():
+    """beta^'s gradient -ubar S3 holds the feedback's own (k3 + D^/phi) S3^2, positive under any
+    noise or ring (docs/control.md 4.6): inside max(delta_D, D^/lambda_D) beta^ only leaks."""
+    g = MDSCGains(gamma_beta=1e-6, eta_beta=0.5, gamma_D=0.0, delta_D=1.0, lambda_D=100.0,
+                  gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0)
+    ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+    beta0 = COEFFS.A / COEFFS.K1
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    ctrl.beta, ctrl.D = 1.2 * beta0, 300.0  # dead zone 3 m/s^2
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 2.5, Reference(0.0)))
+    assert ctrl.beta == pytest.approx(1.2 * beta0 - DT * 1e-6 * 0.5 * 0.2 * beta0, rel=1e-12)
+    ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
+    b = ctrl.beta
+    ctrl.applied(ctrl.update(0.0, DT, 0.0, 0.0, 4.0, Reference(0.0)))
+    assert ctrl.beta == pytest.approx(b - DT * 1e-6 * (ctrl.ubar * 4.0 + 0.5 * (b - beta0)), rel=1e-12)
+    off = MDSC(COEFFS, dataclasses.replace(g, beta_dead_zone=False), OutputLimits(-1e9, 1e9))  # 4.4's law
+    off.reset(0.0, 0.0, 0.0, Reference(0.0))
+    off.beta, off.D = 1.2 * beta0, 300.0
+    off.applied(off.update(0.0, DT, 0.0, 0.0, 2.5, Reference(0.0)))
+    assert off.beta == pytest.approx(1.2 * beta0 - DT * 1e-6 * (off.ubar * 2.5 + 0.5 * 0.2 * beta0), rel=1e-12)
+
+
 def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
     """Under an x3 that is the model's (the Kalman filter: Estimator.model_x3) beta^ holds."""
     ctrl = mdsc(MDSCGains(gamma_beta=1e-6, eta_beta=0.5, delta_D=0.0))

@@ -159,6 +159,7 @@ class MDSCBatch(DSCBatch):
         self.adapt_beta = True  # MDSC.adapt_beta, for every column
         self.mass_scale = None  # MDSC.mass_scale: the batch estimator whose s caps beta^
         self.beta_cap = stack(gains, "beta_cap")
+        self.beta_dead_zone = np.array([g.beta_dead_zone for g in gains])
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
@@ -173,7 +174,11 @@ class MDSCBatch(DSCBatch):
         """Forward Euler of eq 46 with sigma-modification, projection and the freeze; u applied."""
         dt, S3 = self.dt, self.S3
         over = self.u_raw - u
-        dbeta = -self.gamma_beta * (self.ubar * S3 + self.eta_beta * (self.beta - self.beta0)) * dt
+        # MDSC.adapt's dead zone, on a measured x3 only: the noise's and the layer D^ makes
+        dead = np.maximum(self.delta_D, self.D / self.lambda_D) if self.adapt_beta else 0.0
+        beyond = (np.abs(S3) > dead) | ~self.beta_dead_zone
+        grad = np.where(beyond, self.ubar * S3, 0.0)
+        dbeta = -self.gamma_beta * (grad + self.eta_beta * (self.beta - self.beta0)) * dt
         self.beta = np.where((over * dbeta * self.ubar <= 0.0) & self.adapt_beta,
                              np.maximum(self.beta_lo, np.minimum(self.beta_hi, self.beta + dbeta)), self.beta)
         if self.mass_scale is not None:  # MDSC.mass_scale: the cap from the identified mass
@@ -188,8 +193,6 @@ class MDSCBatch(DSCBatch):
         self.th2 = np.where(ok, self.th2 + d2, self.th2)
         self.th3 = np.where(ok, self.th3 + d3, self.th3)
         self.d0 = np.where(ok, np.clip(self.d0 + dd0, -self.d0_max, self.d0_max), self.d0)
-        # MDSC.adapt: on a measured x3 only, the noise's dead zone and the layer D^ makes
-        dead = np.maximum(self.delta_D, self.D / self.lambda_D) if self.adapt_beta else 0.0
         dD = self.gamma_D * (np.maximum(np.abs(S3) - dead, 0.0) - self.eta_D * self.D) * dt
         self.D = np.where(over * self.beta * -dD * self.sat <= 0.0,
                           np.maximum(0.0, np.minimum(self.D_max, self.D + dD)), self.D)

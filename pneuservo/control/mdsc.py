@@ -8,8 +8,8 @@ step changes. Model x3' = th1 x1 + th2 x2 + th3 x3 + lambda u + d, |d| <= D:
     u    = beta^ ubar                                           (eq 41: lambda u = ubar + lambda beta~ ubar)
     thi^' =  g_i (xi S3 - eta_i (thi^ - thi0))                  th0 = (0, -C/A, -B/A)
     d0^'  =  g_0 (S3 - eta_0 (d0^ - d00))                       (control.md 4.1, the bias)
-    beta^' = -g_b (ubar S3 + eta_b (beta^ - beta0))             beta0 = A/K1
-    D^'    =  g_D ((|S3| - max(delta_D, D^/lambda_D))+ - eta_D D^)  (eq 46, sigma-mod., dead zones 4.5-4.6)
+    beta^' = -g_b (ubar S3 [|S3| > dead] + eta_b (beta^ - beta0))  beta0 = A/K1, dead = max(delta_D, D^/lambda_D)
+    D^'    =  g_D ((|S3| - dead)+ - eta_D D^)                    (eq 46, sigma-mod., dead zones 4.5-4.6)
 
 beta^ is projected into beta_range (factors of beta0), d0^ into [-d0_max, d0_max] and D^
 into [0, D_max]. The paper's proof uses sign(S3) and leaks toward zero; control.md (followed
@@ -128,6 +128,7 @@ class MDSCGains(DSCGains):
     beta_range: tuple[float, float] = spec((0.25, 4.0), gt=0, le=100, doc="projection of beta^, factors of A/K1")
     beta_cap: float = spec(1.5, gt=0, le=100, doc="upper bound of beta^ as a factor of the identified A/K1, "
                            "(A/K1)/s, where the estimate measures the mass scale s")
+    beta_dead_zone: bool = spec(True, doc="beta^ learns only on |S3| beyond D^'s dead zone (false: 4.4's law)")
     gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
     eta_D: float = spec(1e-3, ge=0, le=1.0, doc="leakage of D^ toward 0")
     D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
@@ -198,8 +199,16 @@ class MDSC(DSC):
         g = self.gains
         S3 = self.S3
         over = self.u_raw - u  # > 0 where the rig got less than the law asked, < 0 where more
+        # beta^ and D^ learn only the |S3| beyond the dead zone: delta_D, the noise of a measured x3
+        # (control.md 4.5), and the layer D^/lambda_D that D^ itself makes (4.6), which a ring
+        # inside it cannot pump; inside it they only leak. On the model's x3 (adapt_beta off: beta^
+        # holds) eq 46 as printed.
+        layer = self.D / g.lambda_D
+        dead = (layer if layer > g.delta_D else g.delta_D) if self.adapt_beta else 0.0
+        excess = abs(S3) - dead
         # beta^ (projected): frozen when its change would push u further past what is applied.
-        dbeta = -g.gamma_beta * (self.ubar * S3 + g.eta_beta * (self.beta - self._beta0)) * dt
+        grad = self.ubar * S3 if excess > 0.0 or not g.beta_dead_zone else 0.0
+        dbeta = -g.gamma_beta * (grad + g.eta_beta * (self.beta - self._beta0)) * dt
         lo, hi = g.beta_range
         if self.adapt_beta and over * dbeta * self.ubar <= 0.0:
             b = self.beta + dbeta
@@ -218,12 +227,6 @@ class MDSC(DSC):
             self.th3 += d3
             d0 = self.d0 + dd0
             self.d0 = -g.d0_max if d0 < -g.d0_max else g.d0_max if d0 > g.d0_max else d0
-        # eq 46 on |S3| beyond the dead zone delta_D (control.md 4.5): the noise of a measured x3
-        # is no bound to learn (on the model's x3, adapt_beta off, none); and beyond the layer
-        # D^/lambda_D that D^ itself makes (4.6), which a ring inside it cannot pump
-        layer = self.D / g.lambda_D
-        dead = (layer if layer > g.delta_D else g.delta_D) if self.adapt_beta else 0.0
-        excess = abs(S3) - dead
         dD = g.gamma_D * ((excess if excess > 0.0 else 0.0) - g.eta_D * self.D) * dt
         if over * self.beta * -dD * self.sat <= 0.0:
             self.D = max(0.0, min(g.D_max, self.D + dD))
