@@ -77,8 +77,8 @@ class MDSCGains(DSCGains):
     at 1 kHz), or the S3 loop overshoots within one period after a fallback.
     lambda_D = 150 /s and eta_D = 1e-3 (was a fixed layer eps and 2.5e-4; docs/control.md 4.6):
     over 30 s of the 1 Hz 50 mm sine (seeds 0-3, worst) the valve switched 105 times a second from
-    15 s on, and the 20 mm sine about 250 mm 135; with the widening layer 2 and 6, at 0.23 and 0.27
-    mm RMS. `python -m benchmarks.valve_life` measures it. On the model's x3 (the position-only
+    15 s on, and the 20 mm sine about 250 mm 135; with the widening layer 2 and 6, at 0.23 and 0.28
+    mm RMS (seeds 0-7: benchmarks/robustness/valve_life.md). `python -m benchmarks.valve_life` measures it. On the model's x3 (the position-only
     estimate) the layer stays eps, as the dead zone stays off: that loop leans on D^'s gain at rest
     (with the widening layer its 50 mm step hunted across the hold band, 0.135 mm on seed 3).
     D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
@@ -86,8 +86,8 @@ class MDSCGains(DSCGains):
     and that gain carried the x3 error across the valve's band at each reversal of a sine.
     `python -m benchmarks.robust_term` (seeds 0-7, worst, the 1 Hz 50 mm sine's 2nd second; eq 46
     as printed -> this dead zone -> with the widening layer below): switchings a second nominal
-    6 -> 4 -> 2, regulator lag 60 ms 36 -> 10 -> 8, 10 um noise 38 -> 12 -> 4; RMS 0.18 -> 0.19 ->
-    0.22 mm, 0.24 -> 0.28 -> 0.57 mm, 0.20 -> 0.19 -> 0.24 mm. delta_D = 1.5 or 2 cut the switchings further
+    6 -> 4 -> 2, regulator lag 60 ms 36 -> 10 -> 8, 10 um noise 38 -> 12 -> 6; RMS 0.18 -> 0.19 ->
+    0.23 mm, 0.24 -> 0.28 -> 0.55 mm, 0.20 -> 0.19 -> 0.24 mm. delta_D = 1.5 or 2 cut the switchings further
     but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the model's x3
     (adapt_beta off: the position-only estimate) D^ adapts as eq 46 prints it.
 
