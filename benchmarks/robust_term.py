@@ -18,12 +18,12 @@ the piston is chaotic in the run, and each form breaks the floor on a seed now a
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.tables import emit
 from pneuservo import config as config_mod
 from pneuservo import robustness as rb
 from pneuservo import sim
@@ -102,11 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {name} | {ks.max():.3f} mm, {int((ks > 0.1).sum())}/{len(wide)} | {ms.max():.3f} mm, "
                      f"{int((ms > 0.1).sum())}/{len(wide)} | {int((m['rest_switchings_per_s'] > 1).sum())}/{len(wide)} |")
     lines += ["", f"{time.time() - t0:.0f} s, `python -m benchmarks.robust_term`."]
-    text = "\n".join(lines) + "\n"
-    sys.stdout.write(text)
-    if args.out:
-        args.out.write_text(text)
-    return 0
+    return emit(lines, args.out)
 
 
 if __name__ == "__main__":

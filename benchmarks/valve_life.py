@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.tables import emit
 from pneuservo import batch, paper
 from pneuservo import config as config_mod
 from pneuservo import robustness as rb
@@ -86,11 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                                    windows(res.t, res["x_ref"], res["x_true"], res["valve"], args.duration))
                 lines.append(f"| {name} | {key} | {label} | {cells} |")
     lines += ["", f"{time.time() - t0:.0f} s, `python -m benchmarks.valve_life{' '.join([''] + (argv or sys.argv[1:]))}`."]
-    text = "\n".join(lines) + "\n"
-    sys.stdout.write(text)
-    if args.out:
-        args.out.write_text(text)
-    return 0
+    return emit(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -81,12 +81,7 @@ def test_the_cycle_keeps_no_memory(harness, kind):
 def test_the_outputs_comparison_sees_one_ulp(harness):
     from loop_inproc import compare
 
-    h = Harness(0.2, "controller.kind=mdsc")
-    try:
-        h.run()
-        a = h.records()
-    finally:
-        h.close()
+    a, _ = records_of(duration=0.2)
     b = a.copy()
     assert compare(a, b) == ""
     b["wake_latency"][5] += 1e-6  # a timing, not an output
@@ -101,12 +96,7 @@ def test_the_outputs_comparison_skips_a_field_only_one_side_records():
 
     from loop_inproc import compare, one_sided
 
-    h = Harness(0.2, "controller.kind=mdsc")
-    try:
-        h.run()
-        a = h.records()
-    finally:
-        h.close()
+    a, _ = records_of(duration=0.2)
     b = rfn.drop_fields(a, "D", usemask=False)
     assert one_sided(a, b) == (("D",), ()) and one_sided(b, a) == ((), ("D",))
     assert compare(a, b) == "" and compare(b, a) == ""
@@ -114,8 +104,8 @@ def test_the_outputs_comparison_skips_a_field_only_one_side_records():
     assert compare(a, b).startswith("u differs in 1 of")
 
 
-def records_of(*sets: str) -> tuple[np.ndarray, object]:
-    h = Harness(1.0, "controller.kind=mdsc", *sets)
+def records_of(*sets: str, duration: float = 1.0) -> tuple[np.ndarray, object]:
+    h = Harness(duration, "controller.kind=mdsc", *sets)
     try:
         h.run()
         return h.records(), h.loop.drive
