@@ -136,11 +136,12 @@ def _faults(cfg: Config, t: np.ndarray, data: dict[str, np.ndarray], i: int, x0:
 
 def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, controller: str,
              seeds: Sequence[int], estimator: str = "auto", feedback: str = "estimated",
-             extend: bool = True) -> dict[str, Result]:
+             sustain: bool = False) -> dict[str, Result]:
     """One batch: every (scenario, seed) column of ``case`` with ``controller``; ``feedback``
     "ideal" feeds the true states instead (benchmarks/mismatch_bounds.py: law or estimator?).
-    ``extend`` runs MDSC on past the case, to REST_TO after the step and SUSTAIN_TO on the sine,
-    for the valve's at-rest and sustained counts (NaN without it).
+    MDSC's step runs on to REST_TO for the valve's count at rest; with ``sustain`` its sine runs on to
+    SUSTAIN_TO for the sustained count (NaN without it: the bench's claims need it, a tuning search
+    does not pay for it).
     """
     scen, params = [], {}
     rows = [(m, seed) for m in mismatches for seed in seeds]
@@ -150,10 +151,9 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
         for part in path.split("."):
             nominal = getattr(nominal, part)
         params[path] = [t.get(path, nominal) for t in truths]
-    mdsc = controller == "mdsc" and extend
-    rest = mdsc and case.trajectory.startswith("step")
-    sustain = mdsc and not rest
-    duration = max(case.duration, REST_TO if rest else SUSTAIN_TO) if mdsc else case.duration
+    rest = controller == "mdsc" and case.trajectory.startswith("step")
+    sustain = sustain and controller == "mdsc" and not rest
+    duration = max(case.duration, REST_TO) if rest else max(case.duration, SUSTAIN_TO) if sustain else case.duration
     for _, seed in rows:
         scen.append(Scenario(controller=controller, plant="nonlinear", feedback=feedback,
                              trajectory=case.trajectory, duration=duration, seed=seed,
@@ -183,7 +183,8 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
 
 def _job(args: tuple) -> tuple[tuple, dict[str, Result]]:
     cfg, keys, case, ctrl, seeds, estimator = args
-    return (case.label, ctrl, estimator), run_case(cfg, [scenario(k) for k in keys], case, ctrl, seeds, estimator)
+    return (case.label, ctrl, estimator), run_case(cfg, [scenario(k) for k in keys], case, ctrl, seeds, estimator,
+                                                   sustain=True)
 
 
 def run_all(cfg: Config, keys: Sequence[str] = tuple(m.key for m in SCENARIOS), seeds: Sequence[int] = SEEDS,

@@ -144,7 +144,7 @@ def test_the_sine_runs_on_for_the_sustained_count_and_keeps_its_2nd_second_figur
     cfg = config.load()
     _, sine = rb.cases()
     assert rb.SUSTAIN_TO - rb.SUSTAIN_FROM >= 10.0 and rb.SUSTAIN_FROM >= 10.0
-    got = rb.run_case(cfg, [rb.scenario("nominal")], sine, "mdsc", [1])["nominal"].metrics
+    got = rb.run_case(cfg, [rb.scenario("nominal")], sine, "mdsc", [1], sustain=True)["nominal"].metrics
     long = batch.run(cfg, [Scenario(controller="mdsc", plant="nonlinear", trajectory=sine.trajectory,
                                     duration=rb.SUSTAIN_TO, seed=1)], record=("x_ref", "x_true", "u", "valve"))
     valve = long.data["valve"][long.t >= rb.SUSTAIN_FROM, 0]
@@ -154,8 +154,10 @@ def test_the_sine_runs_on_for_the_sustained_count_and_keeps_its_2nd_second_figur
     for name in ("rms_error", "switchings_per_s"):
         assert got[name][0] == pytest.approx(getattr(plain, name)[0], rel=1e-12, abs=1e-15), name
     assert got["sustained_switchings_per_s"][0] <= 10  # the valve lasts (was 100 from 15 s on, control.md 4.6)
-    pid = rb.run_case(cfg, [rb.scenario("nominal")], sine, "pid", [1])["nominal"].metrics
+    pid = rb.run_case(cfg, [rb.scenario("nominal")], sine, "pid", [1], sustain=True)["nominal"].metrics
     assert np.isnan(pid["sustained_switchings_per_s"][0])
+    short = rb.run_case(cfg, [rb.scenario("nominal")], sine, "mdsc", [1])["nominal"].metrics  # a search's
+    assert np.isnan(short["sustained_switchings_per_s"][0]) and short["rms_error"][0] == got["rms_error"][0]
 
 
 def test_the_estimate_that_learns_the_mass_meets_the_mass_half_floors():

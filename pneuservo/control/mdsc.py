@@ -17,8 +17,9 @@ here) uses the boundary layer sat(S3/phi) and leaks toward the nominal values, w
 the estimates bounded under sensor noise. The layer phi grows with D^ so that inside it the robust
 term is a gain of at most lambda_D on S3 (a time-varying boundary layer, as Slotine and Li's), and
 D^ learns only the S3 outside it: eq 46 with a fixed layer let a sine's reversals pump D^ over 30 s
-until the S3 loop rang through the valve 100 times a second (docs/control.md 4.6). A constant load is d0^'s, with a constant
-regressor: it means the same wherever the drive was enabled. x1 in th1^ x1 is the absolute
+until the S3 loop rang through the valve 100 times a second (docs/control.md 4.6). delta_D = 0,
+lambda_D = 1e6 and beta_dead_zone = false give the fixed layer without dead zones (but for
+D^/1e6 <= 0.0015 m/s^2). A constant load is d0^'s, with a constant regressor: it means the same wherever the drive was enabled. x1 in th1^ x1 is the absolute
 position (``origin`` + the x1 the caller passes, which is relative to the enable position),
 and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
 drive was enabled (docs/control.md section 4.2).
