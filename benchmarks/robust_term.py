@@ -1,6 +1,6 @@
 """MDSC's robust term: eq 46 as printed, its dead zone and its widening layer (docs/control.md 4.5-4.6).
 
-    python -m benchmarks.robust_term [--seeds 8] [--out FILE.md]     # about 4 minutes
+    python -m benchmarks.robust_term [--seeds 8] [--out FILE.md]     # about 2 minutes
 
 Three forms of the robust term side by side, in the same run: eq 46 as printed (D^ sat(S3/eps),
 D^' = g_D (|S3| - eta_D D^): any S3, noise included, pumps D^), the dead zone delta_D of 4.5 with
