@@ -53,7 +53,9 @@ def test_claims_take_the_worst_seed_and_the_median_where_said():
 
 
 @pytest.mark.slow
-def test_small_run_writes_report_json_and_plots(tmp_path, capsys):
+def test_small_run_writes_report_json_and_plots(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rb, "SUSTAIN_FROM", 2.5)  # the sustained window, short (the workers fork)
+    monkeypatch.setattr(rb, "SUSTAIN_TO", 4.0)
     out = tmp_path / "rb"
     assert cli(["robustness", "--out", str(out), "--scenarios", "pressure_sensor", "--seeds", "1", "--jobs", "2"]) == 0
     assert "1 scenarios x 1 seeds" in capsys.readouterr().out
@@ -67,6 +69,7 @@ def test_small_run_writes_report_json_and_plots(tmp_path, capsys):
     texts = [c["text"] for c in entry["claims"]]
     assert "MDSC, estimated, 50 mm step: overshoot [%]" in texts
     assert "MDSC, estimated, 1 Hz 50 mm sine: valve switchings per second (2nd second)" in texts
+    assert "MDSC, estimated, 1 Hz 50 mm sine: valve switchings per second (2.5-4 s)" in texts
     for c in entry["claims"]:
         assert set(c) == {"text", "unit", "bound", "relation", "judged_on", "median", "worst", "pass", "per_seed"}
         assert len(c["per_seed"]) == 1 and c["relation"] in ("<=", ">=") and c["judged_on"] in ("worst", "median")
@@ -135,15 +138,18 @@ def test_the_rest_window_is_3_s_of_the_valve_and_leaves_the_step_figures_as_a_1_
     assert got.metrics["rest_switchings_per_s"][0] == np.count_nonzero(np.diff(valve)) / (rb.REST_TO - rb.REST_FROM)
 
 
-def test_the_sine_runs_on_for_the_sustained_count_and_keeps_its_2nd_second_figures():
+def test_the_sine_runs_on_for_the_sustained_count_and_keeps_its_2nd_second_figures(monkeypatch):
     """MDSC's sine goes on to SUSTAIN_TO; the switchings from SUSTAIN_FROM are the valve's own, and the
-    RMS and 2nd-second count stay those of the 2 s case. PID's runs are not extended."""
+    RMS and 2nd-second count stay those of the 2 s case. PID's runs are not extended. The window is
+    made short here (the bench's is 10-20 s: benchmarks/valve_life.py measures how long it lasts)."""
     from pneuservo import batch
     from pneuservo.sim import Scenario
 
     cfg = config.load()
     _, sine = rb.cases()
     assert rb.SUSTAIN_TO - rb.SUSTAIN_FROM >= 10.0 and rb.SUSTAIN_FROM >= 10.0
+    monkeypatch.setattr(rb, "SUSTAIN_FROM", 2.5)
+    monkeypatch.setattr(rb, "SUSTAIN_TO", 4.0)
     got = rb.run_case(cfg, [rb.scenario("nominal")], sine, "mdsc", [1], sustain=True)["nominal"].metrics
     long = batch.run(cfg, [Scenario(controller="mdsc", plant="nonlinear", trajectory=sine.trajectory,
                                     duration=rb.SUSTAIN_TO, seed=1)], record=("x_ref", "x_true", "u", "valve"))
