@@ -153,7 +153,7 @@ def run_case(cfg: Config, mismatches: Sequence[Mismatch], case: paper.Case, cont
         params[path] = [t.get(path, nominal) for t in truths]
     rest = controller == "mdsc" and case.trajectory.startswith("step")
     sustain = sustain and controller == "mdsc" and not rest
-    duration = max(case.duration, REST_TO) if rest else max(case.duration, SUSTAIN_TO) if sustain else case.duration
+    duration = max(case.duration, REST_TO if rest else SUSTAIN_TO if sustain else 0.0)
     for _, seed in rows:
         scen.append(Scenario(controller=controller, plant="nonlinear", feedback=feedback,
                              trajectory=case.trajectory, duration=duration, seed=seed,

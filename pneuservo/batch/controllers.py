@@ -135,8 +135,8 @@ class DSCBatch(_Limits):
 
 class MDSCBatch(DSCBatch):
     """pneuservo.control.mdsc.MDSC per column: adaptive th^, d0^ (projected), beta^ (projected)
-    and D^ sat(S3/phi) in its widening layer, with the scalar law's freeze of every estimate whose change would wind
-    up past the applied u, and its deferred adaptation on the u reported by applied()."""
+    and D^ sat(S3/phi) in its widening layer, with the scalar law's freeze of every estimate whose
+    change would wind up past the applied u, and its deferred adaptation on the u reported by applied()."""
 
     kind = "mdsc"
 

@@ -19,8 +19,8 @@ term is a gain of at most lambda_D on S3 (a time-varying boundary layer, as Slot
 D^ learns only the S3 outside it: eq 46 with a fixed layer let a sine's reversals pump D^ over 30 s
 until the S3 loop rang through the valve 100 times a second (docs/control.md 4.6). delta_D = 0,
 lambda_D = 1e6 and beta_dead_zone = false give the fixed layer without dead zones (but for
-D^/1e6 <= 0.0015 m/s^2). A constant load is d0^'s, with a constant regressor: it means the same wherever the drive was enabled. x1 in th1^ x1 is the absolute
-position (``origin`` + the x1 the caller passes, which is relative to the enable position),
+D^/1e6 <= 0.0015 m/s^2). A constant load is d0^'s, with a constant regressor: it means the same
+wherever the drive was enabled. x1 in th1^ x1 is the absolute position (``origin`` + the x1 the caller passes, which is relative to the enable position),
 and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
 drive was enabled (docs/control.md section 4.2).
 
@@ -59,8 +59,8 @@ class MDSCGains(DSCGains):
     """DSC gains plus the adaptation of theta^, beta^ and D^ (control.md section 4).
 
     Units follow from the laws with S3 in m/s^2 and ubar in m/s^3; what matters for tuning
-    is the leakage rate gamma * eta [1/s] of each estimate (th1^ 8 /s, beta^ and D^
-    0.06 /s here): it keeps an estimate bounded when noise or a limit cycle pumps it.
+    is the leakage rate gamma * eta [1/s] of each estimate (th1^ 8 /s, beta^ 0.06 /s, D^ 0.2 /s
+    here): it keeps an estimate bounded when noise or a limit cycle pumps it.
 
     Defaults, tuned on the worked-default model at 1 kHz with k = 100 /s, tau = 2 ms on
     the linear plant (tests/test_control_mdsc.py: a 5 cm step under Fw = 5 + 5 sin(5 pi t) N,
@@ -79,8 +79,8 @@ class MDSCGains(DSCGains):
     lambda_D = 150 /s and eta_D = 1e-3 (was a fixed layer eps and 2.5e-4; docs/control.md 4.6):
     over 30 s of the 1 Hz 50 mm sine (seeds 0-3, worst) the valve switched 105 times a second from
     15 s on, and the 20 mm sine about 250 mm 135; with the widening layer 2 and 6, at 0.23 and 0.28
-    mm RMS (seeds 0-7: benchmarks/robustness/valve_life.md). `python -m benchmarks.valve_life` measures it. On the model's x3 (the position-only
-    estimate) the layer stays eps, as the dead zone stays off: that loop leans on D^'s gain at rest
+    mm RMS (seeds 0-7: benchmarks/robustness/valve_life.md, `python -m benchmarks.valve_life`).
+    On the model's x3 (the position-only estimate) the layer stays eps, as the dead zone stays off: that loop leans on D^'s gain at rest
     (with the widening layer its 50 mm step hunted across the hold band, 0.135 mm on seed 3).
     D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
     docs/control.md 4.5): as eq 46 prints it, S3's noise alone held D^ at D_max in every run,
@@ -88,8 +88,8 @@ class MDSCGains(DSCGains):
     `python -m benchmarks.robust_term` (seeds 0-7, worst, the 1 Hz 50 mm sine's 2nd second; eq 46
     as printed -> this dead zone -> with the widening layer below): switchings a second nominal
     6 -> 4 -> 2, regulator lag 60 ms 36 -> 10 -> 8, 10 um noise 38 -> 12 -> 6; RMS 0.18 -> 0.19 ->
-    0.23 mm, 0.24 -> 0.28 -> 0.55 mm, 0.20 -> 0.19 -> 0.24 mm. delta_D = 1.5 or 2 cut the switchings further
-    but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the model's x3
+    0.23 mm, 0.24 -> 0.28 -> 0.55 mm, 0.20 -> 0.19 -> 0.24 mm. delta_D = 1.5 or 2 cut the
+    switchings further but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the model's x3
     (adapt_beta off: the position-only estimate) D^ adapts as eq 46 prints it.
 
     k3 = 150 /s (DSC keeps 100): retuned with the honest filter discretisation (control.md

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from pneuservo.config.schema import Config
+from pneuservo.config.typed import to_dict
 from pneuservo.daemon.commands import Command, RequestError, format_reply, parse_request
 from pneuservo.daemon.dispatch import LoopQueue
 from pneuservo.daemon.faultlog import FILE as FAULTS_FILE
@@ -47,8 +48,6 @@ from pneuservo.errors import ConfigError
 TERM_GRACE = 10.0  # s: after SIGTERM, how long the service waits for the loop to close it
 STATS_PERIOD = 10.0  # s: the loop_stats log event
 
-
-
 # What a reload applies: the drive's gains, limits and settings (Drive.apply_config) and the
 # service's recorder; the rest (the rig, realtime, the estimator, the axis, the loop's period,
 # the running law) is the loop's as it started.
@@ -57,7 +56,6 @@ RELOADED = ("controller", "safety", "drive", "telemetry")
 
 def ignored_changes(old: Any, new: Any) -> list[str]:
     """The dotted keys a reload from ``old`` to ``new`` changes but does not apply."""
-    from pneuservo.config.typed import to_dict
 
     def changes(path: str, x: Any, y: Any) -> list[str]:
         if isinstance(x, dict) and isinstance(y, dict):
@@ -70,6 +68,7 @@ def ignored_changes(old: Any, new: Any) -> list[str]:
     keys = [k for section in a if section == "controller" or section not in RELOADED
             for k in changes(section, a[section], b[section])]
     return sorted(k for k in keys if k != "daemon.socket")  # the socket is the command line's
+
 
 class Service(SocketServer):
     """The service's state; ``run()`` serves until the loop side closes."""
