@@ -63,10 +63,15 @@ def _scale(*paths: str, factor: float) -> Callable[[Config], dict[str, object]]:
     return truth
 
 
-def _supply(cfg: Config) -> dict[str, object]:
-    # -20 % of the gauge supply (the shop-line figure): 6 bar gauge -> 4.8 bar gauge.
-    nl = cfg.simulator.nonlinear
-    return {"simulator.nonlinear.p_supply": nl.p_atm + 0.8 * (nl.p_supply - nl.p_atm)}
+def _supply(factor: float) -> Callable[[Config], dict[str, object]]:
+    def truth(cfg: Config) -> dict[str, object]:  # the gauge supply scaled (the shop-line figure)
+        nl = cfg.simulator.nonlinear
+        return {"simulator.nonlinear.p_supply": nl.p_atm + factor * (nl.p_supply - nl.p_atm)}
+    return truth
+
+
+def _all(*truths: Callable[[Config], dict[str, object]]) -> Callable[[Config], dict[str, object]]:
+    return lambda cfg: {path: value for truth in truths for path, value in truth(cfg).items()}
 
 
 NL = "simulator.nonlinear"
@@ -79,7 +84,7 @@ SCENARIOS = (
     Mismatch("friction_x2", "Coulomb and breakaway friction x2", _scale(f"{NL}.coulomb", f"{NL}.breakaway", factor=2.0)),
     Mismatch("Kv_x0.5", "viscous K_v x0.5", _scale(f"{NL}.K_v", factor=0.5)),
     Mismatch("Kv_x2", "viscous K_v x2", _scale(f"{NL}.K_v", factor=2.0)),
-    Mismatch("supply_-20%", "supply pressure -20 % (gauge: 6 -> 4.8 bar)", _supply),
+    Mismatch("supply_-20%", "supply pressure -20 % (gauge: 6 -> 4.8 bar)", _supply(0.8)),
     Mismatch("regulator_60ms", "regulator lag 30 -> 60 ms", lambda cfg: {f"{NL}.regulator_tau": 0.060}),
     Mismatch("dead_volumes_x2", "dead volumes x2",
              _scale(f"{NL}.cylinder.dead_volume_1", f"{NL}.cylinder.dead_volume_2", factor=2.0)),
@@ -87,6 +92,12 @@ SCENARIOS = (
              lambda cfg: {"simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6}),
     Mismatch("pressure_sensor", "pressure sensors: offset 0.05 bar, gain +3 %",
              lambda cfg: {"simulator.sensor.pressure_offset": 5000.0, "simulator.sensor.pressure_gain": 1.03}),
+    # A rig off in several ways at once, each by less than its own scenario (chosen before it was
+    # run, not tuned to pass): a real axis is never off in one parameter only.
+    Mismatch("combined", "several at once: mass x1.5, friction x1.5, regulator 45 ms, supply -10 %, 10 um noise",
+             _all(_scale(f"{NL}.cylinder.mass", factor=1.5), _scale(f"{NL}.coulomb", f"{NL}.breakaway", factor=1.5),
+                  lambda cfg: {f"{NL}.regulator_tau": 0.045}, _supply(0.9),
+                  lambda cfg: {"simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6})),
 )
 KALMAN = "nominal_kalman"  # the nominal plant with the position-only estimator
 

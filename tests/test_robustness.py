@@ -15,7 +15,7 @@ from pneuservo.cli.main import main as cli
 
 def test_every_scenario_changes_the_simulated_truth_only():
     cfg = config.load()
-    assert len(rb.SCENARIOS) == 12 and rb.SCENARIOS[0].truth(cfg) == {}
+    assert len(rb.SCENARIOS) == 13 and rb.SCENARIOS[0].truth(cfg) == {}
     for m in rb.SCENARIOS[1:]:
         truth = m.truth(cfg)
         assert truth and all(path.startswith("simulator.") for path in truth), m.key
@@ -25,6 +25,13 @@ def test_every_scenario_changes_the_simulated_truth_only():
     supply = rb.scenario("supply_-20%").truth(cfg)["simulator.nonlinear.p_supply"]
     p_atm = cfg.simulator.nonlinear.p_atm
     assert supply - p_atm == pytest.approx(0.8 * (cfg.simulator.nonlinear.p_supply - p_atm), rel=1e-12)
+    nl = cfg.simulator.nonlinear
+    combined = rb.scenario("combined").truth(cfg)  # each part as its own scenario computes it, at once
+    assert combined == {"simulator.nonlinear.cylinder.mass": 1.5 * nl.cylinder.mass,
+                        "simulator.nonlinear.coulomb": 1.5 * nl.coulomb, "simulator.nonlinear.breakaway": 1.5 * nl.breakaway,
+                        "simulator.nonlinear.regulator_tau": 0.045,
+                        "simulator.nonlinear.p_supply": pytest.approx(p_atm + 0.9 * (nl.p_supply - p_atm), rel=1e-12),
+                        "simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6}
 
 
 def result(**metrics) -> rb.Result:
