@@ -30,7 +30,7 @@ from pneuservo.sim import Scenario
 
 WINDOWS = ((1.0, 2.0), (4.0, 8.0), (10.0, 20.0), (20.0, 30.0))  # s; then 30 s each to --duration
 SINES = (("1 Hz 50 mm, mid stroke", "sine:amplitude=0.05,frequency=1"),
-         *((f"20 mm about {x * 1e3:.0f} mm", paper._move_then(x, paper.SINE_20)) for x in paper.STROKE))
+         *((f"20 mm about {x * 1e3:.0f} mm", paper.move_then(x, paper.SINE_20)) for x in paper.STROKE))
 FORMS = (("fixed layer eps, eta_D 2.5e-4 (before)", ("controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4",
                                                      "controller.mdsc.beta_dead_zone=false")),
          ("layer max(eps, D^/lambda_D) (shipped)", ()))

@@ -201,13 +201,14 @@ FW_CONST = "const:value=20"
 STROKE = (0.05, 0.15, 0.25)  # m, absolute: the points the 20 mm sine runs about
 
 
-def _move_then(target: float, spec: str) -> str:
+def move_then(target: float, spec: str) -> str:
+    """``spec`` run about the absolute position ``target`` [m], after a profiled move there from mid stroke."""
     d = round(target - 0.15, 6)
     return f"{MOVE_TO.format(d=d)} + {spec}" if d else spec
 
 
 FLOOR_CASES = tuple(
-    [(Case(f"20 mm 1 Hz sine about {x * 1e3:.0f} mm", _move_then(x, SINE_20), duration=4.0, eval_from=2.0),
+    [(Case(f"20 mm 1 Hz sine about {x * 1e3:.0f} mm", move_then(x, SINE_20), duration=4.0, eval_from=2.0),
       ("dsc", "mdsc")) for x in STROKE]
     + [(Case(f"{name} held {where}", traj, duration=3.0, disturbance=dist), ("dsc", "mdsc"))
        for name, dist in (("20 N", FW_CONST), ("Fw", FW_PAPER))
@@ -221,7 +222,7 @@ FLOOR_CASES = tuple(
     # bring the valve from 2 to 100 switchings a second (docs/control.md 4.6).
     + [(Case(f"{label}, 10-30 s", traj, duration=30.0, eval_from=10.0), ("mdsc",))
        for label, traj in (("sine 1 Hz 50 mm", "sine:amplitude=0.05,frequency=1"),
-                           ("20 mm 1 Hz sine about 250 mm", _move_then(0.25, SINE_20)))])
+                           ("20 mm 1 Hz sine about 250 mm", move_then(0.25, SINE_20)))])
 
 
 def floor_jobs(seeds=SEEDS) -> list[Job]:
