@@ -265,6 +265,8 @@ def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> 
         result["max_error_mm"] = None
         result["note"] = (result.get("note", "") + f"; no recording: {exc}").lstrip("; ")
     result["faults"] = sorted({f["name"].lower() for f in run_sum.get("faults", []) if lo <= f["t"] <= hi})
+    # a fault between settle() and the window leaves the window disabled: say which it was
+    result["faults_before"] = sorted({f["name"].lower() for f in run_sum.get("faults", []) if f["t"] < lo})
     # the receivers' refusals by reason (hal.protocol.can_codec.refusals), bus errors included
     by = {"dsp": dsp_sum.get("refused") or {}, "pc": (run_sum.get("rig") or {}).get("refused") or {}}
     if "refused" not in result:

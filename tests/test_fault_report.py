@@ -37,7 +37,7 @@ def test_quick_fault_report_measures_every_row(tmp_path):
     runs = {a["name"]: a for a in report["attacks"]}
     assert set(runs) == {"quiet", "forged"}
     for a in runs.values():
-        assert a["max_error_mm"] is not None and a["overruns"] is not None, a
+        assert a["max_error_mm"] is not None and a["overruns"] is not None, json.dumps(a)  # whole, not truncated
     assert runs["forged"]["sent"] > 100 and runs["quiet"]["applied"] == 0
     md = (tmp_path / "faults.md").read_text()
     assert "| 202 | dsp_watchdog | command_loss | bus |" in md and "| forged |" in md
