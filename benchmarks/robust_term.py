@@ -31,9 +31,9 @@ from pneuservo import sim
 SCENARIOS = ("nominal", "Kv_x0.5", "regulator_60ms", "position_noise")
 DELAYS = (0, 1, 2, 3)  # periods of extra sensor delay
 FIXED = ("controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4",  # the layer stays eps
-         "controller.mdsc.beta_dead_zone=false")
+         "controller.mdsc.beta_dead_zone=false", "controller.mdsc.beta_speed=0")
 FORMS = (("eq 46 as printed (delta_D = 0)", ("controller.mdsc.delta_D=0", *FIXED)), ("dead zone (4.5)", FIXED),
-         ("widening layer (shipped)", ()))
+         ("widening layer, beta^ only while moving (shipped, 4.7)", ()))
 
 
 def _delay(n: int) -> rb.Mismatch:

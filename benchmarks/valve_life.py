@@ -1,6 +1,6 @@
 """Does the valve figure last? MDSC's sines run for 30 s, counted in windows (docs/control.md 4.6).
 
-    python -m benchmarks.valve_life [--seeds 8] [--out FILE.md]     # about 10 minutes
+    python -m benchmarks.valve_life [--seeds 8] [--out FILE.md]     # about 15 minutes
     python -m benchmarks.valve_life --duration 90 --scenarios position_noise --sines 3   # longer
 
 `pneuservo paper` used to count the sine's switchings in its 2nd second only. Run on, the robust
@@ -9,8 +9,9 @@ through the valve 100 times a second. This runs the 1 Hz 50 mm sine at mid strok
 1 Hz sine about 50, 150 and 250 mm (after a move there, as `paper`'s "anywhere in the stroke"),
 MDSC on the nonlinear plant with estimated states, nominal and with 10 um position noise, for
 30 s, and reports the switchings a second and the RMS error in four windows, worst over the
-seeds, for two forms of the robust term in the same run: the fixed layer sat(S3/eps) with
-eta_D = 2.5e-4 (before 4.6) and the shipped layer phi = max(eps, D^/lambda_D).
+seeds, for three forms of the law in the same run: the fixed layer sat(S3/eps) with
+eta_D = 2.5e-4 (before 4.6), the layer phi = max(eps, D^/lambda_D) with beta^ learning at any
+speed (4.6), and the shipped law, where beta^ learns only while |x2| >= v_b (4.7).
 """
 
 from __future__ import annotations
@@ -32,8 +33,10 @@ WINDOWS = ((1.0, 2.0), (4.0, 8.0), (10.0, 20.0), (20.0, 30.0))  # s; then 30 s e
 SINES = (("1 Hz 50 mm, mid stroke", "sine:amplitude=0.05,frequency=1"),
          *((f"20 mm about {x * 1e3:.0f} mm", paper.move_then(x, paper.SINE_20)) for x in paper.STROKE))
 FORMS = (("fixed layer eps, eta_D 2.5e-4 (before)", ("controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4",
-                                                     "controller.mdsc.beta_dead_zone=false")),
-         ("layer max(eps, D^/lambda_D) (shipped)", ()))
+                                                     "controller.mdsc.beta_dead_zone=false",
+                                                     "controller.mdsc.beta_speed=0")),
+         ("layer max(eps, D^/lambda_D), beta^ at any speed (4.6)", ("controller.mdsc.beta_speed=0",)),
+         ("and beta^ only while |x2| >= v_b (shipped, 4.7)", ()))
 SCENARIOS = ("nominal", "position_noise")
 
 

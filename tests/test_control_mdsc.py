@@ -103,7 +103,7 @@ def test_projection_holds_under_a_hostile_run():
 
 def test_beta_stops_winding_up_under_saturation():
     g = dataclasses.replace(MDSCGains(), k1=100.0, k2=100.0, gamma_beta=1e-3, gamma_theta=(0.0, 0.0, 0.0),
-                            gamma_D=0.0, gamma_0=0.0)
+                            gamma_D=0.0, gamma_0=0.0, beta_speed=0.0)  # the freeze, not the speed gate
     ctrl = mdsc(g)
     # A blocked piston 0.2 m behind the reference: S3 = -k1 k2 0.2 m = -2000 m/s^2, ubar = k3 2000 m/s^3 > 0,
     # so beta^' = -g ubar S3 > 0 would raise the saturated u further.
@@ -183,7 +183,7 @@ def test_beta_learns_only_beyond_the_same_dead_zone_and_leaks_inside_it():
     """beta^'s gradient -ubar S3 holds the feedback's own (k3 + D^/phi) S3^2, positive under any
     noise or ring (docs/control.md 4.6): inside max(delta_D, D^/lambda_D) beta^ only leaks."""
     g = MDSCGains(gamma_beta=1e-6, eta_beta=0.5, gamma_D=0.0, delta_D=1.0, lambda_D=100.0,
-                  gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0)
+                  gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0, beta_speed=0.0)
     ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
     beta0 = COEFFS.A / COEFFS.K1
     ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
@@ -199,6 +199,24 @@ def test_beta_learns_only_beyond_the_same_dead_zone_and_leaks_inside_it():
     off.beta, off.D = 1.2 * beta0, 300.0
     off.applied(off.update(0.0, DT, 0.0, 0.0, 2.5, Reference(0.0)))
     assert off.beta == pytest.approx(1.2 * beta0 - DT * 1e-6 * (off.ubar * 2.5 + 0.5 * 0.2 * beta0), rel=1e-12)
+
+
+def test_beta_learns_only_while_the_piston_moves():
+    """|x2| < v_b (beta_speed): stuck or turning, the piston's acceleration is the friction's, so
+    ubar S3 says nothing of the gain and beta^ only leaks (docs/control.md 4.7); beyond v_b it
+    learns, either way, as the dead zone lets it."""
+    g = MDSCGains(gamma_beta=1e-6, eta_beta=0.5, gamma_D=0.0, delta_D=1.0, beta_speed=0.01,
+                  gamma_theta=(0.0, 0.0, 0.0), gamma_0=0.0)
+    beta0 = COEFFS.A / COEFFS.K1
+    for x2, learns in ((0.0, False), (0.009, False), (-0.009, False), (0.011, True), (-0.05, True)):
+        ctrl = MDSC(COEFFS, g, OutputLimits(-1e9, 1e9))
+        ctrl.reset(0.0, x2, 0.0, Reference(0.0, x2))
+        ctrl.beta = 1.2 * beta0
+        ctrl.applied(ctrl.update(0.0, DT, 0.0, x2, 4.0, Reference(0.0, x2)))  # |S3| = 4 beyond the dead zone
+        assert abs(ctrl.S3) > 1.0
+        grad = ctrl.ubar * ctrl.S3 if learns else 0.0
+        assert ctrl.ubar * ctrl.S3 != 0.0
+        assert ctrl.beta == pytest.approx(1.2 * beta0 - DT * 1e-6 * (grad + 0.5 * 0.2 * beta0), rel=1e-12), x2
 
 
 def test_beta_holds_while_adapt_beta_is_off_and_the_rest_adapts():
@@ -238,7 +256,7 @@ def test_beta_is_capped_at_the_gain_the_identified_mass_gives():
     3 A/K1, inside the projection; without a scale the same run takes it to 3.4 A/K1."""
     beta0 = COEFFS.A / COEFFS.K1
     for s, cap in ((2.0, 0.75), (0.5, 3.0), (None, None)):
-        ctrl = mdsc(MDSCGains(gamma_beta=1e-3, beta_cap=1.5))
+        ctrl = mdsc(MDSCGains(gamma_beta=1e-3, beta_cap=1.5, beta_speed=0.0))  # x2 = 0: the cap, not the gate
         ctrl.mass_scale = None if s is None else _Scale(s)
         ctrl.reset(0.0, 0.0, 0.0, Reference(0.0))
         peak = 0.0

@@ -90,7 +90,7 @@ def test_with_10_um_noise_D_hats_dead_zones_keep_the_sine_s_reversals_from_chatt
     _, sine = rb.cases()
     noise = rb.scenario("position_noise")
     printed = load(None, ["controller.mdsc.delta_D=0", "controller.mdsc.lambda_D=1e6", "controller.mdsc.eta_D=2.5e-4",
-                          "controller.mdsc.beta_dead_zone=false"])
+                          "controller.mdsc.beta_dead_zone=false", "controller.mdsc.beta_speed=0"])
     per = {name: rb.run_case(c, [noise], sine, "mdsc", (0, 1, 2, 3))["position_noise"].metrics
            for name, c in (("printed", printed), ("shipped", cfg))}
     assert cfg.controller.mdsc.delta_D > 0.0 and cfg.controller.mdsc.lambda_D < 1e3

@@ -160,6 +160,7 @@ class MDSCBatch(DSCBatch):
         self.mass_scale = None  # MDSC.mass_scale: the batch estimator whose s caps beta^
         self.beta_cap = stack(gains, "beta_cap")
         self.beta_dead_zone = np.array([g.beta_dead_zone for g in gains])
+        self.beta_speed = np.array([g.beta_speed for g in gains])
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:
@@ -176,7 +177,7 @@ class MDSCBatch(DSCBatch):
         over = self.u_raw - u
         # MDSC.adapt's dead zone, on a measured x3 only: the noise's and the layer D^ makes
         dead = np.maximum(self.delta_D, self.D / self.lambda_D) if self.adapt_beta else 0.0
-        beyond = (np.abs(S3) > dead) | ~self.beta_dead_zone
+        beyond = ((np.abs(S3) > dead) | ~self.beta_dead_zone) & (np.abs(x2) >= self.beta_speed)  # and moving
         grad = np.where(beyond, self.ubar * S3, 0.0)
         dbeta = -self.gamma_beta * (grad + self.eta_beta * (self.beta - self.beta0)) * dt
         self.beta = np.where((over * dbeta * self.ubar <= 0.0) & self.adapt_beta,

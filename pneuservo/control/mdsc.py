@@ -8,7 +8,8 @@ step changes. Model x3' = th1 x1 + th2 x2 + th3 x3 + lambda u + d, |d| <= D:
     u    = beta^ ubar                                           (eq 41: lambda u = ubar + lambda beta~ ubar)
     thi^' =  g_i (xi S3 - eta_i (thi^ - thi0))                  th0 = (0, -C/A, -B/A)
     d0^'  =  g_0 (S3 - eta_0 (d0^ - d00))                       (control.md 4.1, the bias)
-    beta^' = -g_b (ubar S3 [|S3| > dead] + eta_b (beta^ - beta0))  beta0 = A/K1, dead = max(delta_D, D^/lambda_D)
+    beta^' = -g_b (ubar S3 [|S3| > dead, |x2| >= v_b] + eta_b (beta^ - beta0))
+                                                                beta0 = A/K1, dead = max(delta_D, D^/lambda_D)
     D^'    =  g_D ((|S3| - dead)+ - eta_D D^)                    (eq 46, sigma-mod., dead zones 4.5-4.6)
 
 beta^ is projected into beta_range (factors of beta0), d0^ into [-d0_max, d0_max] and D^
@@ -17,8 +18,11 @@ here) uses the boundary layer sat(S3/phi) and leaks toward the nominal values, w
 the estimates bounded under sensor noise. The layer phi grows with D^ so that inside it the robust
 term is a gain of at most lambda_D on S3 (a time-varying boundary layer, as Slotine and Li's), and
 D^ learns only the S3 outside it: eq 46 with a fixed layer let a sine's reversals pump D^ over 30 s
-until the S3 loop rang through the valve 100 times a second (docs/control.md 4.6). delta_D = 0,
-lambda_D = 1e6 and beta_dead_zone = false give the fixed layer without dead zones (but for
+until the S3 loop rang through the valve 100 times a second (docs/control.md 4.6). beta^ learns
+only while the piston moves, |x2| >= v_b (beta_speed, 10 mm/s: the axis's Stribeck velocity): at
+a sine's reversals friction holds the piston against u, and that S3 crept beta^ up until the
+daemon's loop about 250 mm rang after a minute (4.7). delta_D = 0, lambda_D = 1e6,
+beta_dead_zone = false and beta_speed = 0 give the fixed layer without dead zones (but for
 D^/1e6 <= 0.0015 m/s^2). A constant load is d0^'s, with a constant regressor: it means the same
 wherever the drive was enabled. x1 in th1^ x1 is the absolute position (``origin`` + the x1 the caller passes, which is relative to the enable position),
 and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
@@ -130,6 +134,9 @@ class MDSCGains(DSCGains):
     beta_cap: float = spec(1.5, gt=0, le=100, doc="upper bound of beta^ as a factor of the identified A/K1, "
                            "(A/K1)/s, where the estimate measures the mass scale s")
     beta_dead_zone: bool = spec(True, doc="beta^ learns only on |S3| beyond D^'s dead zone (false: 4.4's law)")
+    beta_speed: float = spec(0.01, ge=0, le=10, unit="m/s",
+                             doc="v_b: beta^ learns only while |x2| >= v_b (the worked default's Stribeck velocity: "
+                                 "below it friction, not the gain, sets the acceleration); 0: always")
     gamma_D: float = spec(200.0, ge=0, le=1e7, doc="adaptation gain of D^")
     eta_D: float = spec(1e-3, ge=0, le=1.0, doc="leakage of D^ toward 0")
     D_max: float = spec(1500.0, gt=0, le=1e6, unit="m/s^3", doc="projection bound of D^")
@@ -208,7 +215,9 @@ class MDSC(DSC):
         dead = (layer if layer > g.delta_D else g.delta_D) if self.adapt_beta else 0.0
         excess = abs(S3) - dead
         # beta^ (projected): frozen when its change would push u further past what is applied.
-        grad = self.ubar * S3 if excess > 0.0 or not g.beta_dead_zone else 0.0
+        # and only while the piston moves (|x2| >= v_b): stuck or turning, its acceleration is the friction's,
+        # and ubar S3 there read as a weak plant (docs/control.md 4.7)
+        grad = self.ubar * S3 if (excess > 0.0 or not g.beta_dead_zone) and abs(x2) >= g.beta_speed else 0.0
         dbeta = -g.gamma_beta * (grad + g.eta_beta * (self.beta - self._beta0)) * dt
         lo, hi = g.beta_range
         if self.adapt_beta and over * dbeta * self.ubar <= 0.0:
