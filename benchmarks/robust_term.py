@@ -4,8 +4,9 @@
 
 Three forms of the robust term side by side, in the same run: eq 46 as printed (D^ sat(S3/eps),
 D^' = g_D (|S3| - eta_D D^): any S3, noise included, pumps D^), the dead zone delta_D of 4.5 with
-that fixed layer, and the shipped law of 4.6 (the layer max(eps, D^/lambda_D), D^ learning beyond
-it, eta_D 1e-3). The first two keep 4.5's eta_D = 2.5e-4.
+that fixed layer, and the shipped law: 4.6's (the layer max(eps, D^/lambda_D), D^ learning beyond
+it, eta_D 1e-3) with beta^ learning only while the piston moves (4.7). The first two keep 4.5's
+eta_D = 2.5e-4, and beta^ learns at any speed.
 For each, `pneuservo robustness`'s step and sine (MDSC, nonlinear plant, estimated states,
 pneuservo.robustness.run_case) on the scenarios where the valve switched most on the sine, worst
 over the seeds; then the delay margin: the nominal plant with the sensors' readings 0-3 periods
