@@ -36,7 +36,7 @@ FORMS = (("fixed layer eps, eta_D 2.5e-4 (before)", ("controller.mdsc.lambda_D=1
                                                      "controller.mdsc.beta_dead_zone=false",
                                                      "controller.mdsc.beta_speed=0")),
          ("layer max(eps, D^/lambda_D), beta^ at any speed (4.6)", ("controller.mdsc.beta_speed=0",)),
-         ("and beta^ only while |x2| >= v_b (shipped, 4.7)", ()))
+         ("and beta^ only while moving, abs(x2) >= v_b (shipped, 4.7)", ()))
 SCENARIOS = ("nominal", "position_noise")
 
 
