@@ -93,8 +93,10 @@ def test_reload_refuses_the_impossible_and_warns_on_forced_gains_and_changed_lim
 
 def test_forced_unstable_gains_on_the_daemon_fault_405_with_the_outputs_safe():
     """The issue's case on a running daemon: `ctl gains mdsc k1=1.0e6` is refused, with --force
-    the drive oscillates and the supervisor latches OSCILLATION (the time bound is asserted in
-    process, tests/test_plausibility.py: here the machine's load sets the pace)."""
+    the drive oscillates at the next move and the supervisor latches OSCILLATION (the time bound is
+    asserted in process, tests/test_plausibility.py: here the machine's load sets the pace). Held
+    at rest the forced gains can sit still: the held reading gives S1 = 0, and since beta^ learns
+    only while the piston moves (docs/control.md 4.7) nothing else excites the loop."""
     d = Daemon()
     try:
         deadline = time.monotonic() + 10
@@ -106,6 +108,7 @@ def test_forced_unstable_gains_on_the_daemon_fault_405_with_the_outputs_safe():
         r = d.request("gains", {"kind": "mdsc", "values": {"k1": 1.0e6}})
         assert not r["ok"] and "breaks the stability condition k1 dt < 1" in r["error"]
         assert d.request("gains", {"kind": "mdsc", "values": {"k1": 1.0e6}, "force": True})["ok"]
+        d.request("move", {"position": 0.16})  # refused or not, the faulted drive ends the loop below
         deadline = time.monotonic() + 10
         while (st := d.status())["state"] == "enabled" and time.monotonic() < deadline:
             time.sleep(0.05)
