@@ -75,6 +75,7 @@ def _all(*truths: Callable[[Config], dict[str, object]]) -> Callable[[Config], d
 
 
 NL = "simulator.nonlinear"
+NOISE_10UM = {"simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6}  # position_noise's truth
 SCENARIOS = (
     Mismatch("nominal", "nominal (the truth is the model)", lambda cfg: {}),
     Mismatch("mass_x0.5", "moving mass x0.5", _scale(f"{NL}.cylinder.mass", factor=0.5)),
@@ -89,15 +90,14 @@ SCENARIOS = (
     Mismatch("dead_volumes_x2", "dead volumes x2",
              _scale(f"{NL}.cylinder.dead_volume_1", f"{NL}.cylinder.dead_volume_2", factor=2.0)),
     Mismatch("position_noise", "position noise 10 um RMS, 1 um resolution",
-             lambda cfg: {"simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6}),
+             lambda cfg: dict(NOISE_10UM)),
     Mismatch("pressure_sensor", "pressure sensors: offset 0.05 bar, gain +3 %",
              lambda cfg: {"simulator.sensor.pressure_offset": 5000.0, "simulator.sensor.pressure_gain": 1.03}),
     # A rig off in several ways at once, each by less than its own scenario (chosen before it was
     # run, not tuned to pass): a real axis is never off in one parameter only.
     Mismatch("combined", "several at once: mass x1.5, friction x1.5, regulator 45 ms, supply -10 %, 10 um noise",
              _all(_scale(f"{NL}.cylinder.mass", factor=1.5), _scale(f"{NL}.coulomb", f"{NL}.breakaway", factor=1.5),
-                  lambda cfg: {f"{NL}.regulator_tau": 0.045}, _supply(0.9),
-                  lambda cfg: {"simulator.sensor.noise": 10e-6, "simulator.sensor.resolution": 1e-6})),
+                  lambda cfg: {f"{NL}.regulator_tau": 0.045}, _supply(0.9), lambda cfg: dict(NOISE_10UM))),
 )
 KALMAN = "nominal_kalman"  # the nominal plant with the position-only estimator
 

@@ -144,7 +144,7 @@ class MDSCBatch(DSCBatch):
                  limits: Sequence[OutputLimits], dt: float) -> None:
         super().__init__(coeffs, gains, limits, dt)
         for name in ("gamma_beta", "eta_beta", "gamma_D", "eta_D", "D_max", "delta_D", "eps",
-                     "gamma_0", "eta_0", "d00", "d0_max", "lambda_D"):
+                     "gamma_0", "eta_0", "d00", "d0_max", "lambda_D", "beta_cap", "beta_speed"):
             setattr(self, name, stack(gains, name))
         self.g1, self.g2, self.g3 = (np.array([g.gamma_theta[i] for g in gains]) for i in range(3))
         self.e1, self.e2, self.e3 = (np.array([g.eta_theta[i] for g in gains]) for i in range(3))
@@ -158,9 +158,7 @@ class MDSCBatch(DSCBatch):
         self.origin = np.zeros_like(self.C_A)
         self.adapt_beta = True  # MDSC.adapt_beta, for every column
         self.mass_scale = None  # MDSC.mass_scale: the batch estimator whose s caps beta^
-        self.beta_cap = stack(gains, "beta_cap")
         self.beta_dead_zone = np.array([g.beta_dead_zone for g in gains])
-        self.beta_speed = np.array([g.beta_speed for g in gains])
         self._pending = False
 
     def law(self, x1: Array, x2: Array, x3: Array) -> Array:

@@ -24,8 +24,8 @@ a sine's reversals friction holds the piston against u, and that S3 crept beta^ 
 daemon's loop about 250 mm rang after a minute (4.7). delta_D = 0, lambda_D = 1e6,
 beta_dead_zone = false and beta_speed = 0 give the fixed layer without dead zones (but for
 D^/1e6 <= 0.0015 m/s^2). A constant load is d0^'s, with a constant regressor: it means the same
-wherever the drive was enabled. x1 in th1^ x1 is the absolute position (``origin`` + the x1 the caller passes, which is relative to the enable position),
-and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
+wherever the drive was enabled. x1 in th1^ x1 is the absolute position (``origin`` + the x1 the
+caller passes, which is relative to the enable position), and th1 is left out by default (gamma_theta[0] = 0), so no estimate depends on where the
 drive was enabled (docs/control.md section 4.2).
 
 The estimates are integrated by forward Euler over the period dt, after u is computed
@@ -84,8 +84,9 @@ class MDSCGains(DSCGains):
     over 30 s of the 1 Hz 50 mm sine (seeds 0-3, worst) the valve switched 105 times a second from
     15 s on, and the 20 mm sine about 250 mm 135; with the widening layer 2 and 6, at 0.23 and 0.28
     mm RMS (seeds 0-7: benchmarks/robustness/valve_life.md, `python -m benchmarks.valve_life`).
-    On the model's x3 (the position-only estimate) the layer stays eps, as the dead zone stays off: that loop leans on D^'s gain at rest
-    (with the widening layer its 50 mm step hunted across the hold band, 0.135 mm on seed 3).
+    On the model's x3 (the position-only estimate) the layer stays eps, as the dead zone stays off:
+    that loop leans on D^'s gain at rest (with the widening layer its 50 mm step hunted across the
+    hold band, 0.135 mm on seed 3).
     D^ grows only on |S3| beyond delta_D = 1 m/s^2 (the RMS of the x3 error on a sine;
     docs/control.md 4.5): as eq 46 prints it, S3's noise alone held D^ at D_max in every run,
     and that gain carried the x3 error across the valve's band at each reversal of a sine.
@@ -93,8 +94,8 @@ class MDSCGains(DSCGains):
     as printed -> this dead zone -> with the widening layer below): switchings a second nominal
     6 -> 4 -> 2, regulator lag 60 ms 36 -> 10 -> 8, 10 um noise 38 -> 12 -> 6; RMS 0.18 -> 0.19 ->
     0.23 mm, 0.24 -> 0.28 -> 0.55 mm, 0.20 -> 0.19 -> 0.24 mm. delta_D = 1.5 or 2 cut the
-    switchings further but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the model's x3
-    (adapt_beta off: the position-only estimate) D^ adapts as eq 46 prints it.
+    switchings further but break the "anywhere in the stroke" ratio (1.33, 1.37 > 1.3). Under the
+    model's x3 (adapt_beta off: the position-only estimate) D^ adapts as eq 46 prints it.
 
     k3 = 150 /s (DSC keeps 100): retuned with the honest filter discretisation (control.md
     section 3), which removed the accidental lead the gains above were tuned against. With
@@ -214,9 +215,9 @@ class MDSC(DSC):
         layer = self.D / g.lambda_D
         dead = (layer if layer > g.delta_D else g.delta_D) if self.adapt_beta else 0.0
         excess = abs(S3) - dead
+        # beta^ learns only while the piston moves, too (|x2| >= v_b): stuck or turning, its
+        # acceleration is the friction's, and ubar S3 there reads as a weak plant (docs/control.md 4.7).
         # beta^ (projected): frozen when its change would push u further past what is applied.
-        # and only while the piston moves (|x2| >= v_b): stuck or turning, its acceleration is the friction's,
-        # and ubar S3 there read as a weak plant (docs/control.md 4.7)
         grad = self.ubar * S3 if (excess > 0.0 or not g.beta_dead_zone) and abs(x2) >= g.beta_speed else 0.0
         dbeta = -g.gamma_beta * (grad + g.eta_beta * (self.beta - self._beta0)) * dt
         lo, hi = g.beta_range
