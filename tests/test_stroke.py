@@ -1,5 +1,5 @@
 """Motion inside the stroke: trajectories checked whole before they start, braking to a
-margin inside the end positions, enable refused outside them. In-process rig, simulated time."""
+margin inside the end positions, an enable outside them a recovery (only a move inside). In-process rig, simulated time."""
 
 from __future__ import annotations
 
@@ -76,28 +76,53 @@ def test_move_over_the_axis_limits_is_refused(bench):
     assert b.drive.gen.mode.value == "hold"
 
 
-def test_enable_outside_the_end_positions_is_refused_and_inside_the_check_fires(bench):
+def _pulled_out(bench):
+    """A drive disabled with the piston pulled out past safety.x_max = 0.2 m, against its hard
+    stop at 0.3 m, as a coast after a fault leaves it (valve safe)."""
     b = bench(safety__x_max=0.2)
     b.run(50)
     b.inject(InjectKind.STEP, magnitude=-150.0)  # pulls the rod out while disabled: valve safe
     b.run(800)
+    b.inject(InjectKind.CLEAR)
+    b.run(300)
+    assert b.rig.sample.x > 0.2 + b.cfg.safety.x_margin and b.drive.faults == []  # disabled: no fault
+    return b
+
+
+def test_enable_outside_the_end_positions_recovers_with_a_move_inside_and_then_the_check_fires(bench):
+    b = _pulled_out(bench)
     x = b.rig.sample.x
-    assert x > 0.2 + b.cfg.safety.x_margin and b.drive.faults == []  # disabled: no end-position fault
-    with pytest.raises(CommandError) as exc:
-        b.cmd("enable")
-    assert str(exc.value).startswith("enable: refused: the piston at ") and "move it inside first" in str(exc.value)
-    assert b.drive.state is S.DISABLED and b.dsp.state == DspState.SAFE
-    b.inject(InjectKind.CLEAR)
-    b.inject(InjectKind.STEP, magnitude=150.0)  # pushes it back in
-    b.run(1000, until=lambda o: b.rig.sample.x < 0.19)
-    b.inject(InjectKind.CLEAR)
-    b.run(200)
-    b.cmd("enable")
-    b.run(100)
-    assert b.drive.state is S.ENABLED
+    assert b.cmd("enable")["recovering"] is True and b.drive.state is S.ENABLED
+    b.run(300)
+    assert b.drive.faults == [] and abs(b.rig.sample.x - x) < 1e-3  # held where it is
+    for name, args, why in (("trajectory", {"spec": "sine:amplitude=0.01,frequency=1"}, "move it inside first"),
+                            ("move", {"position": 0.25}, "outside the software end positions")):
+        with pytest.raises(CommandError) as exc:
+            b.cmd(name, **args)
+        assert str(exc.value).startswith(name + ": ") and why in str(exc.value) and "\n" not in str(exc.value)
+    assert b.drive.gen.mode.value == "hold"  # nothing changed
+    b.cmd("move", position=0.15)
+    b.run(3000, until=lambda o: o.motion_done)
+    assert abs(b.rig.sample.x - 0.15) < 1e-3 and b.drive.faults == []
+    assert b.drive.status()["recovering"] is False  # inside: the normal band from now on
+    b.cmd("trajectory", spec="sine:amplitude=0.01,frequency=1")
+    b.run(1000)
+    b.cmd("move", position=0.15)
+    b.run(1000, until=lambda o: o.motion_done)
     b.inject(InjectKind.STEP, magnitude=-400.0)  # out again, while enabled: the check's rising edge
     out = b.run(2000, until=lambda o: o.state is not S.ENABLED)
     assert F.END_POSITION in [r.code for r in b.drive.faults] and out.state in (S.QUICK_STOP, S.DISABLED)
+
+
+def test_a_recovery_that_is_pushed_further_out_stops_on_the_end_position_check(bench):
+    b = bench(safety__x_max=0.12)  # the piston starts at 0.15 m: outside
+    b.run(300)
+    x = b.rig.sample.x
+    assert b.cmd("enable")["recovering"] is True
+    b.inject(InjectKind.STEP, magnitude=-400.0)  # further out than where it was enabled
+    out = b.run(2000, until=lambda o: o.state is not S.ENABLED)
+    rec = next(r for r in b.drive.faults if r.code is F.END_POSITION)
+    assert rec.value > x + b.cfg.safety.x_margin - 1e-4 and out.state in (S.QUICK_STOP, S.DISABLED)
 
 
 def test_run_with_a_trajectory_beyond_the_stroke_exits_2_with_the_rig_safe(tmp_path):

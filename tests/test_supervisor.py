@@ -195,3 +195,21 @@ def test_config_refusals_are_one_line(data, msg):
     with pytest.raises(ConfigError) as exc:
         load_section(SafetyConfig, data, "test.yaml", "safety")
     assert msg in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_recovery_band_holds_its_start_and_narrows_once_inside():
+    sup = Supervisor(QUIET, DT)
+    sup.band_from(0.0005)  # enabled 4.5 mm below x_min (5 mm): a recovery
+    assert sup.recovering
+    assert run(sup, 50, sample=good(x=0.0005)) == []  # where it was enabled: no fault
+    sup.configure(QUIET)  # a reload keeps the recovery's band
+    assert run(sup, 50, t0=0.1, sample=good(x=0.003)) == [] and sup.recovering  # coming in
+    assert run(sup, 50, t0=0.2, sample=good(x=0.006)) == [] and not sup.recovering  # inside: normal band
+    got = run(sup, 10, t0=0.3, sample=good(x=0.0019))  # back out past x_min - x_margin: the check's edge
+    assert [r.code for r in got] == [F.END_POSITION]
+    sup = Supervisor(QUIET, DT)
+    sup.band_from(0.0005)
+    got = run(sup, 10, sample=good(x=0.0005 - 0.0031))  # further out than its start by x_margin
+    assert [r.code for r in got] == [F.END_POSITION]
+    sup.band_from(0.15)  # an enable inside: no recovery
+    assert not sup.recovering

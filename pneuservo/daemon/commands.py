@@ -99,7 +99,8 @@ class CommandSpec:
 
 COMMANDS: dict[str, CommandSpec] = {
     "status": CommandSpec(NoArgs, "state, active faults, loop stats, position, reference, controller", True),
-    "enable": CommandSpec(NoArgs, "enable the drive (bumpless: the reference starts at the position)"),
+    "enable": CommandSpec(NoArgs, "enable the drive (bumpless: the reference starts at the position; outside the "
+                                   "end positions a recovery, only a move inside accepted)"),
     "disable": CommandSpec(NoArgs, "disable the drive (safe output)"),
     "quick-stop": CommandSpec(NoArgs, "jerk-limited stop at the configured deceleration, then disable"),
     "reset-fault": CommandSpec(NoArgs, "clear a latched fault (back to disabled; MDSC's estimates to nominal)"),

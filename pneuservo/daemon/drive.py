@@ -323,6 +323,12 @@ class Drive:
         if self.state is not DriveState.ENABLED:
             raise CommandError(f"{name}: drive is {self.state.value}, not enabled")
 
+    def _refuse_while_recovering(self, name: str) -> None:
+        if self.recovering:
+            c = self.cfg.safety
+            raise CommandError(f"{name}: refused: the piston at {self.x:.6g} m is outside the software end "
+                               f"positions [{c.x_min:.6g}, {c.x_max:.6g}] m; move it inside first")
+
     def _cmd_status(self, t: float, name: str, args: dict) -> dict:
         return self.status()
 
@@ -339,10 +345,9 @@ class Drive:
         if blocking:
             raise CommandError(f"{name}: refused while {blocking[0].message}")
         x = self.x
-        lo, hi = self.cfg.safety.x_min, self.cfg.safety.x_max
-        if not lo <= x <= hi:  # the end-position check fires on its rising edge while enabled
-            raise CommandError(f"{name}: refused: the piston at {x:.6g} m is outside the software end "
-                               f"positions [{lo:.6g}, {hi:.6g}] m (safety.x_min, safety.x_max); move it inside first")
+        # Outside the software end positions (a coast after a fault, limits narrowed): a
+        # recovery. The piston is held where it is, and only a move inside is accepted.
+        self.supervisor.band_from(x)
         rig = self.rig
         if rig is not None and rig.state is RigState.INACTIVE:
             rig.activate()  # the rig dropped to inactive on its own sensor time-out: re-arm it
@@ -419,6 +424,12 @@ class Drive:
         return int(self.latched.code) if self.latched is not None else 0
 
     @property
+    def recovering(self) -> bool:
+        """Enabled outside the software end positions (an enable there): until the piston is
+        inside, only a move inside them is accepted (Supervisor.band_from)."""
+        return self.supervisor.recovering and (self.state is _ENABLED or self.state is _QUICK_STOP)
+
+    @property
     def mass_scale(self) -> float:
         """The pressure estimate's s = m_model/m_true: status and telemetry. NaN while nothing
         measures it: an estimator without one (Kalman, Levant), or after the position-only
@@ -462,6 +473,7 @@ class Drive:
 
     def _cmd_trajectory(self, t: float, name: str, args: dict) -> dict:
         self._refuse_unless_enabled(name)
+        self._refuse_while_recovering(name)
         traj = args.get("trajectory")
         if traj is None:
             from pneuservo import trajectory

@@ -55,6 +55,7 @@ DRIVE: tuple[tuple[str, Getter, str], ...] = (
     ("x2", "x2", NUM),
     ("x3", "x3", NUM),
     ("motion_done", "out.motion_done", FLAG),
+    ("recovering", "recovering", FLAG),  # enabled outside the end positions: only a move inside
     ("position_rejected", "supervisor.jump.rejected", INT),
     # MDSC's estimates (docs/control.md section 4.2; NaN under another law), SI
     ("th1", "out.th1", NUM),

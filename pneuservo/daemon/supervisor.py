@@ -185,6 +185,8 @@ class Supervisor:
         self._buckets = [0] * _OVERRUN_BUCKETS
         self._bucket = 0
         self._overrun_sum = 0
+        self.recovering = False  # enabled outside the end positions: see ``band_from``
+        self._recover_x = math.nan
         self.configure(cfg, limits)
 
     def configure(self, cfg: SafetyConfig, limits: OutputLimits | None = None) -> None:
@@ -198,6 +200,7 @@ class Supervisor:
         self.levels[FaultCode.END_POSITION] = FaultLevel(cfg.end_position_level)
         self.levels[FaultCode.FOLLOWING_ERROR] = FaultLevel(cfg.following_level)
         self._bucket_len = cfg.overrun_window / _OVERRUN_BUCKETS
+        self.band_from(self._recover_x if self.recovering else math.nan)
         if hasattr(self, "jump"):
             self.jump.configure(cfg.position_jump, cfg.jump_count, self.dt)
             self.stuck.configure(cfg.stuck_time, cfg.stuck_motion_time, cfg.stuck_travel)
@@ -219,6 +222,20 @@ class Supervisor:
         u = lo if u < lo else hi if u > hi else u
         self.u_prev = u
         return u
+
+    def band_from(self, x: float) -> None:
+        """The end-position check's band for an enable at measured position x [m] (NaN: the
+        normal one). Inside the end positions it is [x_min - x_margin, x_max + x_margin]. An
+        enable outside them is a recovery (docs/run.md): the band is widened to x +- x_margin,
+        so that the piston may be brought back in but not pushed further out, and it returns to
+        normal from the first cycle the measured position is inside [x_min, x_max]."""
+        c = self.cfg
+        lo, hi = c.x_min - c.x_margin, c.x_max + c.x_margin
+        self.recovering = _finite(x) and not c.x_min <= x <= c.x_max
+        if self.recovering:
+            self._recover_x = x
+            lo, hi = min(lo, x - c.x_margin), max(hi, x + c.x_margin)
+        self._lo, self._hi = lo, hi
 
     def target_allowed(self, x: float) -> bool:
         return self.cfg.x_min <= x <= self.cfg.x_max
@@ -276,8 +293,11 @@ class Supervisor:
         hb = heartbeat_age > c.heartbeat_timeout
         jumped = self.jump.persists
         xm = x if self._accepted else x1
-        # while enabled only: enable is refused outside, so every excursion is a rising edge
-        outside = enabled and _finite(xm) and not (c.x_min - c.x_margin <= xm <= c.x_max + c.x_margin)
+        if self.recovering and c.x_min <= xm <= c.x_max:
+            self.band_from(math.nan)  # brought back inside: the normal band from now on
+        # while enabled only: an enable inside starts inside the band, and a recovery's band
+        # holds its start, so every excursion is a rising edge
+        outside = enabled and _finite(xm) and not (self._lo <= xm <= self._hi)
         e = x_ref - xm
         following = self._following(t, e, enabled)
         st = self.stuck
