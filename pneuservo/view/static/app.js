@@ -120,6 +120,8 @@ function showStatus(st) {
     ["x_ref [mm]", fmt(st.x_ref, 1e3)], ["target [mm]", fmt(st.target, 1e3)], ["u [bar]", fmt(st.u, 1e-5)],
     ["motion done", st.motion_done === undefined ? "-" : String(st.motion_done)],
     ["fault", st.fault ? `${st.fault}: ${st.fault_message}` : "none"]];
+  // an enable outside the end positions: nothing but a move inside is accepted until it is there
+  if (st.recovering) items.splice(2, 0, ["recovering", "outside the end positions: move inside"]);
   const rig = st.rig || {};
   items.push(["rig", rig.state || "-"], ["voltage [V]", fmt(rig.voltage, 1, 2)]);
   $("drive").replaceChildren(...items.flatMap(([k, v]) => {
