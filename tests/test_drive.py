@@ -232,7 +232,9 @@ def test_quick_stop_during_a_move_stops_within_the_deceleration_distance(bench):
     out = b.run(2000, until=lambda o: o.state is S.DISABLED)
     assert out.state is S.DISABLED and not out.active
     t_disabled = b.t - b.dt
-    assert t_disabled - t_stop <= v / 3.0 + 3.0 / 300.0 + 0.002  # the stop's duration, not more
+    # the reference's stop, then the piston still for drive.dwell (the outputs go safe only then)
+    t_ref = v / 3.0 + 3.0 / 300.0 + 0.002
+    assert t_ref + b.cfg.drive.dwell - 0.002 <= t_disabled - t_stop <= t_ref + b.cfg.drive.stop_timeout
     d = stop_distance(v, 3.0, 300.0)  # 28.7 mm from 0.4 m/s
     ref_travel = max(row[2] for row in b.log[i:-1]) - ref_at
     assert d - 0.001 <= ref_travel <= d + 1e-4

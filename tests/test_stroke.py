@@ -44,6 +44,7 @@ def test_a_ramp_brakes_to_a_stop_inside_the_margin_and_never_faults(bench, slope
     ("sine:amplitude=0.1,frequency=5", "over drive.v_limit 2 m/s"),
     ("sine:amplitude=0.01,frequency=25", "over drive.a_limit 200 m/s^2"),
     ("ramp:slope=3", "over drive.v_limit"),
+    ("ramp:slope=1", "a stop from 1 m/s needs 256 mm"),  # 2 m/s^2 and 200 m/s^3: it could not brake in time
     ("chirp:amplitude=0.02,f0=0.5,f1=5,duration=10,", ""),
     ("move:distance=0.2", "outside the software end positions"),  # from 0.15 m
 ])
@@ -114,6 +115,27 @@ def test_enable_outside_the_end_positions_recovers_with_a_move_inside_and_then_t
     assert F.END_POSITION in [r.code for r in b.drive.faults] and out.state in (S.QUICK_STOP, S.DISABLED)
 
 
+def test_a_ramp_that_could_not_brake_before_the_end_position_is_refused(bench):
+    b = bench().enabled()
+    b.cmd("move", position=0.035)
+    b.run(2000, until=lambda o: o.motion_done)
+    with pytest.raises(CommandError) as exc:  # 0.5 m/s needs 65.5 mm to stop, 25 mm are left
+        b.cmd("trajectory", spec="ramp:slope=-0.5")
+    assert "a stop from 0.5 m/s needs 65.5 mm" in str(exc.value) and "and 25 mm are left" in str(exc.value)
+    b.cmd("trajectory", spec="ramp:slope=-0.05")  # 1.1 mm: braked in time
+    b.run(2000)
+    assert b.drive.state is S.ENABLED and b.rig.sample.x > b.cfg.safety.x_min
+    assert [r.code for r in b.drive.faults] == [F.REFERENCE_CLIPPED]
+
+
+def test_no_trajectory_starts_outside_the_end_positions_even_one_that_ends_inside(bench):
+    b = bench(safety__x_min=0.17)  # the piston starts at 0.15 m
+    b.run(300)
+    for spec in ("step:height=0.03", "const:value=0.05", "sine:amplitude=0.005,frequency=1,offset=0.04"):
+        why = b.drive.trajectory_refusal("trajectory", {}, parse(spec), b.drive.x)  # the start-up check's
+        assert why.startswith("trajectory: refused: the piston at 0.15") and why.endswith("move it inside first")
+
+
 def test_a_recovery_that_is_pushed_further_out_stops_on_the_end_position_check(bench):
     b = bench(safety__x_max=0.12)  # the piston starts at 0.15 m: outside
     b.run(300)
@@ -144,3 +166,21 @@ def test_run_with_a_trajectory_beyond_the_stroke_exits_2_with_the_rig_safe(tmp_p
     assert summary["reason"] == "refused" and summary["state"] == "disabled" and summary["t"] < 1.0
     assert summary["dsp"]["state"] == "SAFE" and summary["dsp"]["voltage"] == 0.0
     assert summary["rig"]["commands"] == 0  # never enabled: nothing reached the valve
+
+
+def test_a_quick_stop_holds_until_the_piston_has_stopped_then_disables(bench):
+    """An end-position stop that finds a heavy piston still moving (a 2 m/s move on 1.5 kg
+    overshoots 0.29 m) holds it with the law until it is still, rather than letting it coast
+    with the outputs safe (it had disabled 2 ms after the fault at 0.5 m/s, and the piston fell back 45 mm)."""
+    b = bench(simulator__nonlinear__cylinder__mass=1.5).enabled()
+    b.cmd("move", position=0.29, vmax=2.0, amax=200.0, jmax=1e6)
+    b.run(3000, until=lambda o: o.state is not S.ENABLED)
+    assert [r.code for r in b.drive.faults] == [F.END_POSITION] and b.drive.state is S.QUICK_STOP
+    t_fault = b.t
+    b.run(2000, until=lambda o: o.state is S.DISABLED)
+    d = b.cfg.drive
+    assert b.drive.state is S.DISABLED and b.t - t_fault <= d.stop_timeout + 0.1
+    assert abs(b.drive.x2) <= d.stop_speed  # still when the outputs went safe
+    x = b.rig.sample.x
+    b.run(1000)
+    assert abs(b.rig.sample.x - x) < 0.002 and b.cfg.safety.x_min < x < 0.3  # and it stays there

@@ -211,5 +211,10 @@ def test_a_recovery_band_holds_its_start_and_narrows_once_inside():
     sup.band_from(0.0005)
     got = run(sup, 10, sample=good(x=0.0005 - 0.0031))  # further out than its start by x_margin
     assert [r.code for r in got] == [F.END_POSITION]
+    assert "outside the recovery band [-0.0025, " in got[0].message  # the band that tripped
     sup.band_from(0.15)  # an enable inside: no recovery
     assert not sup.recovering
+    sup = Supervisor(dataclasses.replace(QUIET, x_margin=0.0), DT)
+    sup.band_from(0.0005)  # no margin: the band still reaches RECOVERY_SLACK (1 mm) past the start
+    assert run(sup, 50, sample=good(x=0.0005 - 0.0009)) == []
+    assert [r.code for r in run(sup, 5, t0=0.1, sample=good(x=0.0005 - 0.0011))] == [F.END_POSITION]

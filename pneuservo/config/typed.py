@@ -140,7 +140,8 @@ def build(cls: type[T], data: Any, path: str = "") -> T:
     for key in data:
         if key not in fields:
             hint = difflib.get_close_matches(str(key), list(fields), n=1)
-            extra = f" (did you mean {hint[0]!r}?)" if hint else f" (known: {', '.join(fields)})"
+            extra = (f" (did you mean {hint[0]!r}?)" if hint else f" (known: {', '.join(fields)})" if fields
+                     else " (none are taken)")
             shown = str(key) if str(key).isprintable() and len(str(key)) <= 60 else repr(str(key)[:60])
             raise BuildError(_join(path, shown), f"unknown key{extra}")  # one line, whatever the key
     kwargs: dict[str, Any] = {}

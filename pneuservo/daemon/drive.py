@@ -78,6 +78,12 @@ class DriveConfig:
                               "piston and 1 kg, (p_s - p_atm) S1 / m = 480 m/s^2)")
     brake_margin: float = spec(0.005, ge=0, le=0.1, unit="m",
                                doc="a ramp is braked to a stop this far inside the software end position")
+    stop_speed: float = spec(0.01, ge=0, le=10, unit="m/s",
+                             doc="a quick stop disables once its reference has stopped and the piston has "
+                                 "been this slow for drive.dwell (the axis's Stribeck velocity): not while "
+                                 "it still coasts")
+    stop_timeout: float = spec(0.5, ge=0, le=10, unit="s",
+                               doc="... or this long after the reference stopped, however fast it is")
 
     def check(self) -> None:
         if self.vmax > self.v_limit:
@@ -154,6 +160,7 @@ class Drive:
         self._follow_estimator()
         self.holding = Holding(vc.hold_band, cfg.drive.dwell)
         self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the status's rate
+        self._ref_stopped = self._slow_since = math.nan  # when a quick stop's reference stopped, and the piston
 
     # -- the cycle ---------------------------------------------------------------------
 
@@ -226,7 +233,7 @@ class Drive:
                        f"{self.gen.x_max:.6g}] m", x_ref)
         elif not self.gen.clipped:
             sup.active.discard(_CLIPPED)
-        if self.state is _QUICK_STOP and self.gen.finished:
+        if self.state is _QUICK_STOP and self.gen.finished and self._stopped(t):
             self.state = _DISABLED
         active = self.state is _ENABLED or self.state is _QUICK_STOP
         self.u_raw = u_raw
@@ -305,6 +312,20 @@ class Drive:
         d = self.cfg.drive
         self.gen.stop(d.quick_stop_deceleration, d.quick_stop_jerk)
         self.state = DriveState.QUICK_STOP
+        self._ref_stopped = self._slow_since = math.nan
+
+    def _stopped(self, t: float) -> bool:
+        """Whether a quick stop whose reference has stopped may disable: the piston has been
+        slower than drive.stop_speed for drive.dwell, or drive.stop_timeout has passed. Disabled at once, a piston
+        that an end-position stop found moving coasted on with the outputs safe, into the end stop."""
+        if self._ref_stopped != self._ref_stopped:
+            self._ref_stopped = t
+        d = self.cfg.drive
+        if abs(self.x2) > d.stop_speed:
+            self._slow_since = math.nan
+        elif self._slow_since != self._slow_since:
+            self._slow_since = t
+        return t - self._slow_since >= d.dwell or t - self._ref_stopped >= d.stop_timeout
 
     def fault(self, t: float, code: int, message: str, value: float = 0.0) -> None:
         """An external fault (e.g. the loop caught a RigError): recorded, and acted on by level."""
@@ -325,9 +346,15 @@ class Drive:
 
     def _refuse_while_recovering(self, name: str) -> None:
         if self.recovering:
-            c = self.cfg.safety
-            raise CommandError(f"{name}: refused: the piston at {self.x:.6g} m is outside the software end "
-                               f"positions [{c.x_min:.6g}, {c.x_max:.6g}] m; move it inside first")
+            raise CommandError(self._outside(name, self.x))
+
+    def _outside(self, name: str, x: float) -> str:
+        """Why nothing but a move inside may start from x [m] outside the end positions, or ''."""
+        c = self.cfg.safety
+        if c.x_min <= x <= c.x_max:
+            return ""
+        return (f"{name}: refused: the piston at {x:.6g} m is outside the software end positions "
+                f"[{c.x_min:.6g}, {c.x_max:.6g}] m; move it inside first")
 
     def _cmd_status(self, t: float, name: str, args: dict) -> dict:
         return self.status()
@@ -339,7 +366,9 @@ class Drive:
         if self.state is DriveState.ENABLED:
             return self.status()
         if self.state is not DriveState.DISABLED:
-            hint = ": reset-fault first" if self.state is DriveState.FAULT else ""
+            hint = (": reset-fault first" if self.state is DriveState.FAULT else
+                    ": no valid position reading yet (rig.out_of_range counts readings outside the sensor's range)"
+                    if self.state is DriveState.INIT else "")
             raise CommandError(f"{name}: drive is {self.state.value}{hint}")
         blocking = self.supervisor.blocking(BLOCKS_ENABLE)
         if blocking:
@@ -489,10 +518,18 @@ class Drive:
         return self.status()
 
     def trajectory_refusal(self, name: str, args: dict, traj: Any, base: float) -> str:
-        """Why the trajectory command cannot start from ``base`` [m], or ''."""
+        """Why the trajectory command cannot start from ``base`` [m], or ''. From outside the end
+        positions none may (a recovery: only a move inside), even one that would end inside."""
+        outside = self._outside(name, base)
+        if outside:
+            return outside
         ext = args.get("extent") or Extent.of(traj, self.dt)  # the service computes it, off the loop
         c, d = self.cfg.safety, self.cfg.drive
         why = ext.refusal(base, c.x_min, c.x_max, d.v_limit, d.a_limit)
+        if not why and ext.lo is None:  # unbounded (a ramp): it must be able to brake in time
+            probe = Reference()
+            traj.sample_into(ext.v[1], probe)
+            why = self.gen.brake_refusal(base, probe.v, self.dt)
         return f"{name}: {traj.to_spec()}: refused: {why}" if why else ""
 
     def _cmd_controller(self, t: float, name: str, args: dict) -> dict:

@@ -139,6 +139,19 @@ class ReferenceGenerator:
         self.x_min, self.x_max, self.D_brake, self.J_brake, self.margin = x_min, x_max, D, J, margin
         self.lo, self.hi = min(x_min, self.base), max(x_max, self.base)
 
+    def brake_refusal(self, base: float, v: float, dt: float) -> str:
+        """Why a trajectory that runs on at v [m/s] from base [m] (a ramp: braked, not checked
+        whole) could not be stopped at (D, J) by ``margin`` inside the end position ahead, or ''."""
+        if v == 0.0:
+            return ""
+        room = (self.x_max - self.margin - base) if v > 0 else (base - self.x_min - self.margin)
+        need = stop_distance(v, self.D_brake, self.J_brake) + abs(v) * dt
+        if need <= room:
+            return ""
+        return (f"a stop from {abs(v):.4g} m/s needs {need * 1e3:.4g} mm (drive.quick_stop_deceleration, "
+                f"quick_stop_jerk) and {max(room, 0.0) * 1e3:.4g} mm are left before drive.brake_margin "
+                f"inside the end position ahead")
+
     def hold(self, x: float) -> None:
         r = self.ref
         r.x, r.v, r.a, r.j = x, 0.0, 0.0, 0.0

@@ -25,6 +25,9 @@ from pneuservo.control.base import OutputLimits
 from pneuservo.daemon.plausibility import JumpFilter, OscillationDetector, StuckDetector
 
 HISTORY = 256  # fault records kept; older ones are dropped
+# How far a recovery's band reaches past the enable position at least [m]: a piston held where
+# it was enabled reads its sensor's noise about that position, and x_margin may be 0.
+RECOVERY_SLACK = 0.001
 
 
 class FaultCode(enum.IntEnum):
@@ -228,13 +231,15 @@ class Supervisor:
         normal one). Inside the end positions it is [x_min - x_margin, x_max + x_margin]. An
         enable outside them is a recovery (docs/run.md): the band is widened to x +- x_margin,
         so that the piston may be brought back in but not pushed further out, and it returns to
-        normal from the first cycle the measured position is inside [x_min, x_max]."""
+        normal from the first cycle the measured position is inside [x_min, x_max]. The widened
+        edge is at least RECOVERY_SLACK past x."""
         c = self.cfg
         lo, hi = c.x_min - c.x_margin, c.x_max + c.x_margin
         self.recovering = _finite(x) and not c.x_min <= x <= c.x_max
         if self.recovering:
             self._recover_x = x
-            lo, hi = min(lo, x - c.x_margin), max(hi, x + c.x_margin)
+            slack = max(c.x_margin, RECOVERY_SLACK)
+            lo, hi = min(lo, x - slack), max(hi, x + slack)
         self._lo, self._hi = lo, hi
 
     def target_allowed(self, x: float) -> bool:
@@ -414,6 +419,10 @@ class Supervisor:
             return f"no DSP heartbeat for {v:.3g} s (safety.heartbeat_timeout {c.heartbeat_timeout} s)"
         if code == F.DSP_FAULT:
             return f"DSP reports FAULT (code {int(v)})"
+        if code == F.END_POSITION and self.recovering:
+            return (f"measured position {v:.6g} m is outside the recovery band [{self._lo:.6g}, {self._hi:.6g}] m "
+                    f"(enabled at {self._recover_x:.6g} m, outside the software end positions "
+                    f"[{c.x_min:.6g}, {c.x_max:.6g}] m)")
         if code == F.END_POSITION:
             return (f"measured position {v:.6g} m is outside the software end positions "
                     f"[{c.x_min:.6g}, {c.x_max:.6g}] m (+- {c.x_margin:.3g} m)")
