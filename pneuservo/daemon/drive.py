@@ -160,7 +160,8 @@ class Drive:
         self._follow_estimator()
         self.holding = Holding(vc.hold_band, cfg.drive.dwell)
         self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the status's rate
-        self._ref_stopped = self._slow_since = math.nan  # when a quick stop's reference stopped, and the piston
+        # a quick stop's: when its reference stopped, and since when the piston has been slow
+        self._ref_stopped = self._slow_since = math.nan
 
     # -- the cycle ---------------------------------------------------------------------
 
@@ -316,8 +317,9 @@ class Drive:
 
     def _stopped(self, t: float) -> bool:
         """Whether a quick stop whose reference has stopped may disable: the piston has been
-        slower than drive.stop_speed for drive.dwell, or drive.stop_timeout has passed. Disabled at once, a piston
-        that an end-position stop found moving coasted on with the outputs safe, into the end stop."""
+        slower than drive.stop_speed for drive.dwell, or drive.stop_timeout has passed.
+        Disabled at once, a piston that an end-position stop found moving coasted on with the
+        outputs safe, into the end stop."""
         if self._ref_stopped != self._ref_stopped:
             self._ref_stopped = t
         d = self.cfg.drive
