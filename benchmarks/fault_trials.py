@@ -8,7 +8,7 @@ time) and over the bus (benchmarks/faults_bus.py, sim-plant as its own process).
 
 The bounds are on the fault; the safe output is held to the fault's bound plus one period
 (``disable`` level: the safe output goes out in the cycle of the fault and the DSP takes it
-in its next period) or plus the quick stop (``stop`` level: ``stop_time``).
+in its next period) or plus the quick stop and its hold (``stop`` level: ``stop_time``).
 """
 
 from __future__ import annotations
@@ -53,9 +53,11 @@ def period(cfg: Config) -> float:
 
 
 def stop_time(cfg: Config) -> float:
-    """Upper bound of the quick stop from MOTION: v/a + a/j, plus one period."""
+    """Upper bound of the quick stop from MOTION: v/a + a/j, plus one period, plus its hold
+    until the piston is still (drive.dwell below drive.stop_speed), at most drive.stop_timeout."""
     d = cfg.drive
-    return MOTION_PEAK_SPEED / d.quick_stop_deceleration + d.quick_stop_deceleration / d.quick_stop_jerk + period(cfg)
+    return (MOTION_PEAK_SPEED / d.quick_stop_deceleration + d.quick_stop_deceleration / d.quick_stop_jerk
+            + period(cfg) + d.stop_timeout)
 
 
 def _first_frame(cfg: Config) -> tuple[float, str]:

@@ -239,7 +239,8 @@ def render(report: dict) -> str:
            "to the safe output (in process: the cycle that wrote it; over the bus: the DSP receiving the "
            "first safe request) and to the DSP's outputs safe (its state SAFE, FAULT or BOOT). The safe "
            "output's bound is the fault's plus one period (level disable) or plus the quick stop from "
-           "the trial's motion (level stop). A row is ok when the fault came within its bound and, "
+           "the trial's motion and its hold until the piston is still, at most drive.stop_timeout "
+           "(level stop). A row is ok when the fault came within its bound and, "
            "unless it is a warning, the DSP was safe within the safe bound. Over the bus the loop stamps "
            "a fault with its cycle's deadline, which can be up to one period before the DSP's stamp of "
            "the frame it read (two processes, two 1 ms grids): the bus figures are good to about 1 ms.", "",
