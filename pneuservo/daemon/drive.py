@@ -346,15 +346,11 @@ class Drive:
         if self.state is not DriveState.ENABLED:
             raise CommandError(f"{name}: drive is {self.state.value}, not enabled")
 
-    def _refuse_while_recovering(self, name: str) -> None:
-        if self.recovering:
-            raise CommandError(self._outside(name, self.x))
-
     def _outside(self, name: str, x: float) -> str:
         """Why nothing but a move inside may start from x [m] outside the end positions, or ''."""
-        c = self.cfg.safety
-        if c.x_min <= x <= c.x_max:
+        if self.supervisor.target_allowed(x):
             return ""
+        c = self.cfg.safety
         return (f"{name}: refused: the piston at {x:.6g} m is outside the software end positions "
                 f"[{c.x_min:.6g}, {c.x_max:.6g}] m; move it inside first")
 
@@ -504,7 +500,8 @@ class Drive:
 
     def _cmd_trajectory(self, t: float, name: str, args: dict) -> dict:
         self._refuse_unless_enabled(name)
-        self._refuse_while_recovering(name)
+        if self.recovering:  # the piston, not the reference, must be inside: a recovery's move leads it
+            raise CommandError(self._outside(name, self.x))
         traj = args.get("trajectory")
         if traj is None:
             from pneuservo import trajectory

@@ -145,7 +145,7 @@ class ReferenceGenerator:
         if v == 0.0:
             return ""
         room = (self.x_max - self.margin - base) if v > 0 else (base - self.x_min - self.margin)
-        need = stop_distance(v, self.D_brake, self.J_brake) + abs(v) * dt
+        need = self._stop_need(v, 0.0, dt)
         if need <= room:
             return ""
         return (f"a stop from {abs(v):.4g} m/s needs {need * 1e3:.4g} mm (drive.quick_stop_deceleration, "
@@ -200,13 +200,17 @@ class ReferenceGenerator:
         """Would a stop begun now (braking at D, J) end past the margin inside the end position ahead?"""
         if v == 0.0:
             return False
-        J = self.J_brake
         s = 1.0 if v > 0 else -1.0
-        # an acceleration toward the limit adds the speed gained while jerking it down to 0
-        a_on = a * s
-        v_eff = abs(v) + (a_on * a_on / (2.0 * J) if a_on > 0 else 0.0)
-        reach = x + s * (stop_distance(v_eff, self.D_brake, J) + abs(v) * dt)
+        reach = x + s * self._stop_need(v, a, dt)
         return reach > self.hi - self.margin if s > 0 else reach < self.lo + self.margin
+
+    def _stop_need(self, v: float, a: float, dt: float) -> float:
+        """Travel [m] of a stop at (D, J) begun a period from now, from speed v and acceleration a."""
+        J = self.J_brake
+        # an acceleration along v adds the speed gained while jerking it down to 0
+        a_on = a if v > 0 else -a
+        v_eff = abs(v) + (a_on * a_on / (2.0 * J) if a_on > 0 else 0.0)
+        return stop_distance(v_eff, self.D_brake, J) + abs(v) * dt
 
     def _stop_step(self, dt: float) -> None:
         """One period of a jerk-limited stop: a follows -sign(v) min(D, sqrt(2 J |v|)), the

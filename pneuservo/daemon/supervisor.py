@@ -189,7 +189,7 @@ class Supervisor:
         self._bucket = 0
         self._overrun_sum = 0
         self.recovering = False  # enabled outside the end positions: see ``band_from``
-        self._recover_x = math.nan
+        self._recover_x = math.nan  # where, while recovering
         self.configure(cfg, limits)
 
     def configure(self, cfg: SafetyConfig, limits: OutputLimits | None = None) -> None:
@@ -203,7 +203,7 @@ class Supervisor:
         self.levels[FaultCode.END_POSITION] = FaultLevel(cfg.end_position_level)
         self.levels[FaultCode.FOLLOWING_ERROR] = FaultLevel(cfg.following_level)
         self._bucket_len = cfg.overrun_window / _OVERRUN_BUCKETS
-        self.band_from(self._recover_x if self.recovering else math.nan)
+        self.band_from(self._recover_x)
         if hasattr(self, "jump"):
             self.jump.configure(cfg.position_jump, cfg.jump_count, self.dt)
             self.stuck.configure(cfg.stuck_time, cfg.stuck_motion_time, cfg.stuck_travel)
@@ -235,9 +235,9 @@ class Supervisor:
         edge is at least RECOVERY_SLACK past x."""
         c = self.cfg
         lo, hi = c.x_min - c.x_margin, c.x_max + c.x_margin
-        self.recovering = _finite(x) and not c.x_min <= x <= c.x_max
+        self.recovering = _finite(x) and not self.target_allowed(x)
+        self._recover_x = x if self.recovering else math.nan
         if self.recovering:
-            self._recover_x = x
             slack = max(c.x_margin, RECOVERY_SLACK)
             lo, hi = min(lo, x - slack), max(hi, x + slack)
         self._lo, self._hi = lo, hi
@@ -298,7 +298,7 @@ class Supervisor:
         hb = heartbeat_age > c.heartbeat_timeout
         jumped = self.jump.persists
         xm = x if self._accepted else x1
-        if self.recovering and c.x_min <= xm <= c.x_max:
+        if self.recovering and self.target_allowed(xm):
             self.band_from(math.nan)  # brought back inside: the normal band from now on
         # while enabled only: an enable inside starts inside the band, and a recovery's band
         # holds its start, so every excursion is a rising edge
