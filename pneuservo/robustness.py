@@ -129,17 +129,15 @@ def _faults(cfg: Config, t: np.ndarray, data: dict[str, np.ndarray], i: int, x0:
     sup = Supervisor(cfg.safety, cfg.loop.period, cfg.controller.limits)
     pos, prs = PositionSensor(cfg.rig.position), PressureSensor(cfg.rig.pressure)
     s = Sample(fresh=True, age=0.0)
-    d = {k: data[k][:, i] for k in RECORD}
-    dt = cfg.loop.period
-    v_ref = np.gradient(d["x_ref"], dt)
+    v_ref = np.gradient(data["x_ref"][:, i], cfg.loop.period)
+    # Python floats, column by column: indexing numpy scalars cost as much as the checks themselves
+    cols = [t] + [data[k][:, i] + x0 for k in ("x", "x_ref", "x1_fb")] + [data[k][:, i] for k in
+                                                                       ("p1", "p2", "x2_fb", "x3_fb", "u")]
     seen: list[str] = []
-    for k in range(t.size):
-        s.x = float(d["x"][k]) + x0
-        s.p1, s.p2 = float(d["p1"][k]), float(d["p2"][k])
-        s.valid = pos.in_range(s.x) and prs.in_range(s.p1) and prs.in_range(s.p2)
-        rec = sup.check(float(t[k]), s, float(d["x_ref"][k]) + x0, float(d["x1_fb"][k]) + x0,
-                        float(d["x2_fb"][k]), float(d["x3_fb"][k]), float(d["u"][k]), 0, True, math.nan, 0,
-                        float(v_ref[k]))
+    for tk, x, x_ref, x1, p1, p2, x2, x3, u, vr in zip(*(c.tolist() for c in cols), v_ref.tolist()):
+        s.x, s.p1, s.p2 = x, p1, p2
+        s.valid = pos.in_range(x) and prs.in_range(p1) and prs.in_range(p2)
+        rec = sup.check(tk, s, x_ref, x1, x2, x3, u, 0, True, math.nan, 0, vr)
         if rec is not None and rec.code.name not in seen:
             seen.append(rec.code.name)
     return seen
