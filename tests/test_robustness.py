@@ -197,3 +197,22 @@ def test_the_estimate_that_learns_the_mass_meets_the_mass_half_floors():
     assert held.metrics["overshoot"][0] > 0.05
     uncapped = rb.run_case(config.load(None, ["controller.mdsc.beta_cap=100"]), mm, sine, "mdsc", [0])["mass_x0.5"]
     assert uncapped.metrics["switchings_per_s"][0] > 50
+
+
+def test_a_report_with_misses_says_where_what_bounds_them_is_measured(tmp_path):
+    """Issue 10: where a floor cannot be met, the report says what bounds it: docs/control.md 4.3
+    and benchmarks/mismatch_bounds.py's table, named under the count (and only when a claim fails)."""
+    from pneuservo.cli.robustness import write_report
+
+    def doc(ok: bool) -> dict:
+        claim = {"text": "MDSC, estimated, 50 mm step: overshoot [%]", "median": 1.0, "worst": 1.0 if ok else 9.0,
+                 "relation": "<=", "bound": 5.0, "judged_on": "worst", "pass": ok}
+        return {"elapsed_s": 1.0, "seeds": [0, 1],
+                "scenarios": {"mass_x2": {"label": "moving mass x2", "pass": ok, "faults": [], "claims": [claim]}}}
+
+    write_report(tmp_path, doc(False), {})
+    lines = (tmp_path / "report.md").read_text().splitlines()
+    i = lines.index("**0/1 scenarios pass every claim; 1 claims fail.**")
+    assert "docs/control.md section 4.3" in lines[i + 2] and "benchmarks.mismatch_bounds" in lines[i + 2]
+    write_report(tmp_path, doc(True), {})
+    assert "docs/control.md section 4.3" not in (tmp_path / "report.md").read_text()

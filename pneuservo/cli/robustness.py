@@ -74,6 +74,9 @@ def write_report(out: Path, doc: dict, truths: dict[str, dict]) -> None:
              f"t = {rb.SUSTAIN_FROM:g} s to {rb.SUSTAIN_TO:g} s of MDSC's sine, run on past its 2 s.", "",
              f"**{sum(e['pass'] for e in scen.values())}/{len(scen)} scenarios pass every claim; "
              f"{len(failed)} claims fail.**", "",
+             *(["What bounds each miss, measured one cause at a time (true states against estimates, the axis "
+                "model told the truth, one gain or rate changed): docs/control.md section 4.3, and "
+                "`python -m benchmarks.mismatch_bounds` (benchmarks/robustness/bounds.md).", ""] if failed else []),
              "| scenario | truth | claims passed | faults |", "|---|---|---|---|"]
     for key, e in scen.items():
         truth = ", ".join(f"{p.split('.', 1)[1]} = {v:g}" for p, v in truths.get(key, {}).items()) or "as the model"
