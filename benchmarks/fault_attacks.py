@@ -54,28 +54,38 @@ def _bus(group: str) -> can.BusABC:
     return can.Bus(interface="udp_multicast", channel=group, receive_own_messages=False)
 
 
+def _record(bus: can.BusABC, seconds: float) -> list[tuple[float, can.Message]]:
+    rec: list[tuple[float, can.Message]] = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        m = bus.recv(timeout=0.01)
+        if m is not None:
+            rec.append((time.monotonic() - t0, m))
+    return rec
+
+
+def _replay(bus: can.BusABC, rec: list[tuple[float, can.Message]], seconds: float) -> int:
+    """``rec`` sent again as it came, frame for frame, over and over for ``seconds``: frames sent."""
+    sent = 0
+    start = time.monotonic()
+    while time.monotonic() - start < seconds and rec:
+        base = time.monotonic()
+        for dt, m in rec:
+            wait = dt - (time.monotonic() - base)
+            if wait > 0:
+                time.sleep(wait)
+            bus.send(m)
+            sent += 1
+            if time.monotonic() - start >= seconds:
+                break
+    return sent
+
+
 def replay(pair, group: str, window: float) -> dict:
     bus = _bus(group)
     try:
-        rec: list[tuple[float, can.Message]] = []
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 0.5:
-            m = bus.recv(timeout=0.01)
-            if m is not None:
-                rec.append((time.monotonic() - t0, m))
-        sent = 0
-        start = time.monotonic()
-        while time.monotonic() - start < window - 0.5 and rec:
-            base = time.monotonic()
-            for dt, m in rec:
-                wait = dt - (time.monotonic() - base)
-                if wait > 0:
-                    time.sleep(wait)
-                bus.send(m)
-                sent += 1
-                if time.monotonic() - start >= window - 0.5:
-                    break
-        return {"sent": sent}
+        rec = _record(bus, 0.5)
+        return {"sent": _replay(bus, rec, window - 0.5)}
     finally:
         bus.shutdown()
 
@@ -229,6 +239,26 @@ def _can_cfg():
 
 ATTACKS = {"replay": replay, "forged": forged, "flood": flood, "malformed": malformed,
            "slowloris": slowloris, "fifo": fifo}
+
+
+# The fault trial's attack (benchmarks/fault_trials.py: 210), not a row of the attack table: what
+# hal.rig calls persistent refusals. Next to an intact stream the replay above is counted and the
+# control goes on, as designed, so it cannot provoke 210.
+
+def replay_lossy(pair, group: str, window: float) -> dict:
+    """The replay, while 30 % of the DSP's sensor frames are lost (a jammed bus): refusals with losses."""
+    from hal.messages import Inject, InjectKind
+
+    bus = _bus(group)
+    try:
+        rec = _record(bus, 0.5)
+        pair.inject(Inject(InjectKind.LOSS, 0.3, window - 0.5))
+        return {"sent": _replay(bus, rec, window - 0.5)}
+    finally:
+        bus.shutdown()
+
+
+TRIAL_ATTACKS = {"replay_lossy": replay_lossy}
 
 
 def run_one(work: Path, group: str, cfg_args: list[str], name: str, fn, log) -> dict:

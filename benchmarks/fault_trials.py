@@ -20,6 +20,7 @@ from typing import Callable
 from hal.messages import InjectKind as K
 from pneuservo.config.schema import Config
 from pneuservo.daemon.supervisor import FaultCode as F
+from pneuservo.fallback import STUCK_TIME
 
 BoundFn = Callable[[Config], tuple[float, str]]
 
@@ -34,7 +35,8 @@ class Trial:
     """One provocation. ``action`` is (verb, *args): ('inject', kind, magnitude, duration), ('reject',) a command out of the DSP's range sent on the
     PC's own link, ('force', newton, hz) a load step (hz 0) or sine, ('command', name, args), ('overruns', n) n overrun events, ('stall', n, seconds) n stops of the
     loop process, ('nan',) / ('raise',) a controller whose update returns NaN / raises,
-    ('gains', kind, values) a gains command; ``setup`` a trajectory or 'near_end'; ``run``
+    ('gains', kind, values) a gains command, ('tx_fail', seconds) every send of the PC's link failing,
+    ('attack', name, seconds) one of benchmarks.fault_attacks' (bus only); ``setup`` a trajectory or 'near_end'; ``run``
     the seconds to watch after it; ``clear`` an Inject(CLEAR) when the watch ends."""
 
     name: str
@@ -46,6 +48,7 @@ class Trial:
     bus: bool = True  # can it be provoked from outside the PC (over the bus)?
     inproc: bool = True  # does it need no bus?
     why_not_bus: str = ""
+    reenable: bool = False  # over the bus: disable and enable first (what the last trial left must not carry over)
 
 
 def period(cfg: Config) -> float:
@@ -137,16 +140,29 @@ TRIALS: tuple[Trial, ...] = (
           why_not_bus="an exception in the drive's update is a software fault of the PC"),
     Trial("oscillation", ("gains", "mdsc", {"k1": 1.0e6}), {
         405: _b(lambda c: 0.15, "issue 11 part 2: within 150 ms of the limit cycle")}),
-    Trial("bus_error", ("attack", "malformed", 1.0), {
-        209: _b(lambda c: 1.0, "issue 11 part 4: a persistent bus failure is a fault (this one: 1 s of "
-                               "malformed frames)")}, inproc=False, setup=""),
-    Trial("e2e_refused", ("attack", "replay", 1.5), {
-        210: _b(lambda c: 1.5, "issue 11 part 4: persistent refusals are a fault (this one: 1 s of "
-                               "replayed frames)")}, inproc=False, setup=""),
+    Trial("bus_error", ("tx_fail", 1.0), {
+        209: _b(lambda c: c.rig.e2e.fault_time + 2 * period(c),
+                "issue 11 part 4: a persistent bus failure is a fault (this one: every send of the PC's link "
+                "fails, as a CAN transmitter whose frames nobody acknowledges): rig.e2e.fault_time + 2 periods")},
+          bus=False, why_not_bus="another node can only send frames, which are counted as malformed or refused "
+                                 "while the control goes on (the attack rows); a failing bus call is the PC's own "
+                                 "driver's"),
+    Trial("e2e_refused", ("attack", "replay_lossy", 1.5), {
+        210: _b(lambda c: 0.5 + 1.5 * c.rig.e2e.fault_time + 2 * period(c),
+                "issue 11 part 4: persistent refusals are a fault (this one: 0.5 s recorded, then replayed "
+                "while 30 % of the sensor frames are lost): the recording, two half-windows of "
+                "rig.e2e.fault_time with losses and refusals (the first partly), + 2 periods")},
+          inproc=False, setup=""),
+    # issue 10 part 6: the pressures fail, the loop keeps control on position only (a warning)
+    Trial("pressure_range", ("inject", K.RANGE, 1.0, 0.02), {F.PRESSURE_FALLBACK: _first_frame}, reenable=True),
+    Trial("pressure_stuck", ("inject", K.STUCK, 1.0, 0.0), {
+        F.PRESSURE_FALLBACK: _b(lambda c: STUCK_TIME + period(c),
+                                "pneuservo.fallback.STUCK_TIME of bit-identical readings while the piston "
+                                "moves, + 1 period")}, reenable=True),
     Trial("end_position", ("force", -600.0, 0.0), {
         F.END_POSITION: _b(lambda c: 0.1, "a 600 N load beats the cylinder (about 480 N at 6 bar on its "
                                           "32 mm bore): 10 mm + safety.x_margin of travel in 100 ms")},
-          setup="near_end"),
+          setup="near_end", reenable=True),
 )
 
 

@@ -65,9 +65,9 @@ class Stepped:
         rig, drive = self.rig, self.drive
         try:
             s = rig.read()
-        except RigError as exc:
+        except RigError as exc:  # as the daemon's loop: a BusFault carries its own code (209, 210)
             s = rig.sample
-            drive.fault(t, FaultCode.RIG_ERROR, str(exc), s.age)
+            drive.fault(t, getattr(exc, "code", FaultCode.RIG_ERROR), str(exc), getattr(exc, "value", s.age))
             rig.safe()
         if s.fresh and rig.state == RigState.INACTIVE:
             rig.activate()
@@ -157,6 +157,16 @@ def provoke(b: Stepped, trial: Trial) -> tuple[float, str]:
         return t0, note
     elif verb == "overruns":
         return b.dsp.t, ""
+    elif verb == "tx_fail":  # the PC's transmitter fails: a CAN controller whose frames nobody acknowledges
+        seconds, = args
+        real, t_end = b.link._send_raw, b.dsp.t + seconds
+
+        def failing(unit):
+            if b.dsp.t < t_end:
+                raise OSError("no acknowledgement: the transmitter is failing (provoked)")
+            real(unit)
+        b.link._send_raw = failing
+        return b.dsp.t, f"every send of the PC's link fails for {seconds:g} s"
     return b.dsp.events[-1][0] * b.dt, note
 
 

@@ -139,7 +139,10 @@ class Pair:
 
 def settle(pair: Pair, trial: Trial) -> None:
     """Drive enabled (and still so 0.3 s later) and in the trial's motion, whatever the last
-    trial left; raises OSError when it cannot be enabled within 15 s."""
+    trial left; raises OSError when it cannot be enabled within 15 s. A trial that needs a fresh
+    enable (``reenable``: the pressure fallback holds until one) is disabled first."""
+    if trial.reenable:
+        pair.req("disable")
     deadline = time.monotonic() + 15.0
     enabled_since = None
     st: dict = {}
@@ -214,8 +217,8 @@ def bus_trial(pair: Pair, cfg, trial: Trial) -> list[Row]:
         if not reply.get("ok"):
             note = f"refused: {reply.get('error')}"
     elif verb == "attack":
-        from benchmarks.fault_attacks import ATTACKS
-        result = ATTACKS[args[0]](pair, pair.group, args[1])
+        from benchmarks.fault_attacks import ATTACKS, TRIAL_ATTACKS
+        result = {**ATTACKS, **TRIAL_ATTACKS}[args[0]](pair, pair.group, args[1])
         note = f"{result.get('sent')} frames"
     elif verb == "overruns":
         n, gap = args

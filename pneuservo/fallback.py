@@ -25,6 +25,7 @@ import math
 from pneuservo.estimator import Estimator, KalmanEstimator, PressureEstimator
 
 NOT_FINITE, STUCK = 1, 2  # why the pressures were given up (the fault's value)
+STUCK_TIME = 0.2  # [s] bit-identical readings while the piston moves that are stuck (the default)
 REASONS = {NOT_FINITE: "missing, not finite or out of range", STUCK: "stuck while the piston moved"}
 
 
@@ -34,7 +35,7 @@ class PressureFallback(Estimator):
     kind = "pressure"
 
     def __init__(self, pressure: PressureEstimator, kalman: KalmanEstimator,
-                 stuck_time: float = 0.2, stuck_travel: float = 0.001) -> None:
+                 stuck_time: float = STUCK_TIME, stuck_travel: float = 0.001) -> None:
         self.pressure, self.kalman = pressure, kalman
         self.stuck_time, self.stuck_travel = stuck_time, stuck_travel
         self.reset(0.0)

@@ -73,6 +73,35 @@ def test_a_replayed_capture_is_refused_and_the_loop_holds_position(netns, rundir
     assert summary["refused"]["replay"] > 0.3 * sent["sent"], summary["refused"]  # the replayed commands
 
 
+@pytest.mark.slow
+def test_a_replay_while_sensor_frames_go_missing_is_a_fault_with_the_outputs_safe(netns, rundir):
+    """hal.rig's persistent refusals: the same replay while 30 % of the DSP's sensor frames are lost
+    (sim-plant's LOSS injection, as on a jammed bus) faults the drive with 210 E2E_REFUSED and
+    puts the outputs safe; next to an intact stream (the test above) it is only counted."""
+    dsp = netns.popen(PNEUSERVO + ["sim-plant", "-i", "udp_multicast", "-c", netns.group, "--realtime", "70",
+                                   "--inject-stdin", *TOLERANT],
+                      cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = start(netns, "run", "-i", "udp_multicast", "-c", netns.group, "--socket", str(rundir / "s.sock"),
+                "--enable", *TOLERANT)
+    try:
+        wait_for(rundir, run, lambda s: s.get("state") == "enabled")
+        replay = netns.popen(ATTACK + ["-c", netns.group, "replay", "--record", "0.5", "--duration", "1.5"],
+                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(0.7)  # past the recording: the replay has begun
+        dsp.stdin.write("LOSS:0.3:1.2\n")
+        dsp.stdin.flush()
+        rc, out, err = finish(replay, 60)
+        assert rc == 0, err[-2000:]
+        st = wait_for(rundir, run, lambda s: s.get("state") == "fault", timeout=30)
+        assert st["fault"] == 210 and "frames were refused" in st["fault_message"], st
+        from hal.messages import Valve
+        assert st["rig"]["voltage"] == 0.0 and st["rig"]["valve"] == int(Valve.B), st["rig"]  # the safe command
+    finally:
+        run.send_signal(signal.SIGTERM)
+        run.communicate(timeout=30)
+    stop(dsp)
+
+
 def key_file(tmp_path) -> str:
     path = tmp_path / "bus.key"
     path.write_text(os.urandom(32).hex())

@@ -217,3 +217,42 @@ def test_the_registry_opens_the_in_process_backend_by_default(cfg):
 def test_the_in_process_rig_offers_no_prefetch(rig):
     """Its poll steps the emulated DSP: taken early, the sample would be older than the read."""
     assert not rig.can_prefetch
+
+
+class _Deaf(InprocLink):
+    """The in-process link with a transmitter that fails once told to (``failing``): every send
+    raises in the driver, as a CAN controller whose frames nobody acknowledges; frames still arrive."""
+
+    failing = False
+
+    def _send_raw(self, unit):
+        if self.failing:
+            raise OSError("no acknowledgement (provoked)")
+        super()._send_raw(unit)
+
+
+def test_sends_that_fail_on_every_cycle_are_a_bus_fault_after_the_fault_time(cfg):
+    """hal.rig: bus errors in every read for rig.e2e.fault_time raise BusFault(209) while ACTIVE,
+    and the rig is INACTIVE after it; a failed send before that is only counted."""
+    from hal.drivers.inproc import EmulatedDSP
+    from hal.rig import BUS_ERROR, BusFault
+
+    link = _Deaf(EmulatedDSP(cfg, seed=1), "pc")
+    rig = active(Rig(link, cfg.rig))
+    try:
+        for _ in range(20):
+            rig.read()
+            rig.write(1e5)
+        link.failing = True
+        t0 = rig.clock()
+        with pytest.raises(BusFault, match=r"bus errors for \d+ ms \(rig.e2e.fault_time 50 ms\)") as exc:
+            for _ in range(200):
+                rig.read()
+                rig.write(1e5)
+        assert exc.value.code == BUS_ERROR
+        waited = rig.clock() - t0
+        assert cfg.rig.e2e.fault_time < waited <= cfg.rig.e2e.fault_time + 2 * cfg.loop.period
+        assert rig.state == RigState.INACTIVE and rig.link.stats["tx_errors"] > 40
+    finally:
+        link.failing = False
+        rig.close()
