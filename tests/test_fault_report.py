@@ -41,3 +41,11 @@ def test_quick_fault_report_measures_every_row(tmp_path):
     assert runs["forged"]["sent"] > 100 and runs["quiet"]["applied"] == 0
     md = (tmp_path / "faults.md").read_text()
     assert "| 202 | dsp_watchdog | command_loss | bus |" in md and "| forged |" in md
+
+
+def test_a_trial_provokes_every_fault_code():
+    """Issue 11's report provokes every code: a code added to FaultCode without a trial (105 had
+    none until issue 10's fallback got two) would show in the report only as a row without figures."""
+    from benchmarks.fault_trials import uncovered
+
+    assert uncovered() == []
