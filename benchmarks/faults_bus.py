@@ -84,7 +84,9 @@ class Pair:
                                                  "--inject-stdin", *dsp_args, *cfg_args],
                                     cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=open(work / f"{tag}-dsp.log", "w"), text=True, preexec_fn=_die_with_parent)
-        self.run = subprocess.Popen(PNEUSERVO + ["run", *bus, "--socket", str(self.sock), *cfg_args, *run_args],
+        # its own state directory: the provoked faults stay out of the user's fault history
+        self.run = subprocess.Popen(PNEUSERVO + ["run", *bus, "--socket", str(self.sock), *cfg_args,
+                                                 "--set", f"daemon.state_directory={work}", *run_args],
                                     cwd=REPO, preexec_fn=_die_with_parent, stdout=subprocess.PIPE, stderr=open(self.run_log, "w"), text=True)
         self.client: Client | None = None
         try:

@@ -33,10 +33,14 @@ STALL_TOLERANT = ["--set", "rig.sensor_timeout=0.25"]
 @pytest.fixture(autouse=True)
 def private_runtime_dir(tmp_path_factory, monkeypatch) -> None:
     """A daemon a test starts without --socket binds in $XDG_RUNTIME_DIR (pneuservo.daemon.paths):
-    each test gets its own, so concurrent test runs on one machine never meet on /tmp's socket."""
+    each test gets its own, so concurrent test runs on one machine never meet on /tmp's socket.
+    Its fault history (pneuservo.daemon.faultlog) goes to $XDG_STATE_HOME, the test's own too:
+    the suite's provoked faults never reach the user's ~/.local/state/pneuservo."""
     d = tmp_path_factory.mktemp("xdg")
     d.chmod(0o700)
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(d))
+    monkeypatch.setenv("XDG_STATE_HOME", str(d / "state"))
+    monkeypatch.delenv("STATE_DIRECTORY", raising=False)
 
 
 @pytest.fixture
