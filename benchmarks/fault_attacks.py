@@ -37,6 +37,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from benchmarks.fault_trials import REPLAY_RECORD
 from hal.messages import CommandFrame, Valve
 from hal.protocol.can_codec import CanCodec
 from pneuservo.cli.ctl import Client
@@ -84,8 +85,8 @@ def _replay(bus: can.BusABC, rec: list[tuple[float, can.Message]], seconds: floa
 def replay(pair, group: str, window: float) -> dict:
     bus = _bus(group)
     try:
-        rec = _record(bus, 0.5)
-        return {"sent": _replay(bus, rec, window - 0.5)}
+        rec = _record(bus, REPLAY_RECORD)
+        return {"sent": _replay(bus, rec, window - REPLAY_RECORD)}
     finally:
         bus.shutdown()
 
@@ -251,9 +252,9 @@ def replay_lossy(pair, group: str, window: float) -> dict:
 
     bus = _bus(group)
     try:
-        rec = _record(bus, 0.5)
-        pair.inject(Inject(InjectKind.LOSS, 0.3, window - 0.5))
-        return {"sent": _replay(bus, rec, window - 0.5)}
+        rec = _record(bus, REPLAY_RECORD)
+        pair.inject(Inject(InjectKind.LOSS, 0.3, window - REPLAY_RECORD))
+        return {"sent": _replay(bus, rec, window - REPLAY_RECORD)}
     finally:
         bus.shutdown()
 

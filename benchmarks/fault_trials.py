@@ -23,6 +23,7 @@ from pneuservo.daemon.supervisor import FaultCode as F
 from pneuservo.fallback import STUCK_TIME
 
 BoundFn = Callable[[Config], tuple[float, str]]
+REPLAY_RECORD = 0.5  # [s] of the bus the replay attacks record before they send it again (fault_attacks)
 
 # What the drive does while the fault is provoked: a slow sine, so that a stuck sensor is
 # a sensor stuck while the drive commands motion (issue 11, part 3).
@@ -148,7 +149,7 @@ TRIALS: tuple[Trial, ...] = (
                                  "while the control goes on (the attack rows); a failing bus call is the PC's own "
                                  "driver's"),
     Trial("e2e_refused", ("attack", "replay_lossy", 1.5), {
-        210: _b(lambda c: 0.5 + 1.5 * c.rig.e2e.fault_time + 2 * period(c),
+        210: _b(lambda c: REPLAY_RECORD + 1.5 * c.rig.e2e.fault_time + 2 * period(c),
                 "issue 11 part 4: persistent refusals are a fault (this one: 0.5 s recorded, then replayed "
                 "while 30 % of the sensor frames are lost): the recording, two half-windows of "
                 "rig.e2e.fault_time with losses and refusals (the first partly), + 2 periods")},
