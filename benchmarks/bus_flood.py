@@ -20,9 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -46,9 +48,11 @@ def one_run(duration: float, rate: float | None, max_rx: int) -> dict:
     with NetNs() as ns:
         dsp = ns.popen(PS + ["sim-plant", "-i", "udp_multicast", "-c", ns.group, *RT, *TOLERANT], cwd=REPO,
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        sock = Path(f"/tmp/psflood-{os.getpid()}-{max_rx}-{int(rate or 0)}.sock")
+        work = Path(tempfile.mkdtemp(prefix="psflood-", dir="/tmp"))
+        sock = work / "s.sock"
         run = ns.popen(PS + ["run", "-i", "udp_multicast", "-c", ns.group, "--socket", str(sock), "--enable",
-                             "--duration", str(duration), "--set", f"rig.e2e.max_rx_frames={max_rx}", *TOLERANT],
+                             "--duration", str(duration), "--set", f"rig.e2e.max_rx_frames={max_rx}", *TOLERANT,
+                             "--set", f"daemon.state_directory={work}"],  # not the user's fault history
                        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         flood = None
         if rate:  # once the loop runs (its service answers): a flood at start-up only slows the start
@@ -65,7 +69,7 @@ def one_run(duration: float, rate: float | None, max_rx: int) -> dict:
             sent = last_json(fout)
         dsp.send_signal(signal.SIGTERM)
         dsp.communicate(timeout=20)
-    sock.unlink(missing_ok=True)
+    shutil.rmtree(work, ignore_errors=True)
     run = subprocess.CompletedProcess(run.args, run.returncode, out, err)
     if run.returncode != 0 and "{" not in run.stdout:
         raise RuntimeError(f"pneuservo run failed: {run.stderr.strip()[-800:]}")

@@ -9,6 +9,11 @@ pneuservo.daemon.loop.Loop.run orders it) on the in-process emulated DSP in simu
 one fresh rig per trial (benchmarks/fault_trials.py). Every time is on the DSP's clock and
 measured from the tick the DSP recorded for the injection: to the fault record, to the first
 safe output the loop wrote, and to the DSP's outputs safe (its state SAFE, FAULT or BOOT).
+Then, for AFTER_SAFE more seconds, what the safe output does to the piston (the emulated
+DSP's true position and speed): its travel, its peak speed, and whether it reaches an end
+of the stroke and how fast. The safe output exhausts one chamber through the valve at once
+and the other only as the regulator's set pressure falls: what that chamber still holds
+drives the piston (docs/daemon.md, "Fault levels").
 
 Over the bus (benchmarks/faults_bus.py, run inside a private network namespace): `pneuservo
 sim-plant` and `pneuservo run` as their own processes on udp_multicast, the injections sent
@@ -42,6 +47,7 @@ from pneuservo.errors import CommandError, RigError
 REPO = Path(__file__).resolve().parent.parent
 QUICK = ("silence", "overpressure", "command_loss")  # the --quick trials
 SAFE_STATES = ("state SAFE", "state FAULT", "state BOOT")
+AFTER_SAFE = 1.0  # [s] watched after a trial's own time, the outputs safe, for the piston's motion
 
 
 class Stepped:
@@ -58,11 +64,13 @@ class Stepped:
         self.k = 0
         self.overruns = 0
         self.log: list[tuple[float, bool]] = []  # (DSP time of the cycle, safe output written)
+        self.motion: list[tuple[float, float]] = []  # the piston's true (x [m], v [m/s]) at each cycle's start
 
     def cycle(self):
         t = self.k * self.dt
         self.k += 1
         rig, drive = self.rig, self.drive
+        self.motion.append(self.dsp.plant.states[:2])
         try:
             s = rig.read()
         except RigError as exc:  # as the daemon's loop: a BusFault carries its own code (209, 210)
@@ -188,9 +196,32 @@ def run_trial(cfg: Config, trial: Trial) -> list[Row]:
         written = next((t - t_inj for t, safe in b.log if safe and t > t_inj), None)
         dsp_safe = next((tick * b.dt - t_inj for tick, what in b.dsp.events
                          if what in SAFE_STATES and tick * b.dt >= t_inj), None)
-        return rows_for(cfg, trial, "in process", records, lambda r: r.t + b.dt - t_inj, written, dsp_safe, note)
+        rows = rows_for(cfg, trial, "in process", records, lambda r: r.t + b.dt - t_inj, written, dsp_safe, note)
+        if written is not None and any(r.level in ("disable", "stop") for r in rows):
+            b.run(AFTER_SAFE)
+            after = motion_after(b, t_inj + written)
+            if trial.action[0] == "force":  # not the safe output's doing alone
+                after["note"] = f"the trial's {abs(trial.action[1]):g} N load acts throughout"
+            for r in rows:
+                r.extra["after_safe"] = after
+        return rows
     finally:
         b.close()
+
+
+def motion_after(b: Stepped, t_safe: float) -> dict:
+    """The piston from the first safe output on: where it was, how far and fast it went, and
+    whether it reached an end of the stroke (the speed there: the largest in the 5 ms before)."""
+    k0 = next(k for k, (t, _) in enumerate(b.log) if t >= t_safe)
+    xs = [x for x, _ in b.motion[k0:]]
+    vs = [abs(v) for _, v in b.motion[k0:]]
+    L = b.cfg.simulator.nonlinear.cylinder.stroke
+    hit = next((k for k, x in enumerate(xs) if x <= 0.0 or x >= L), None)
+    return {"x_safe": round(xs[0], 5), "travel": round(max(abs(x - xs[0]) for x in xs), 5),
+            "v_peak": round(max(vs), 3), "seconds": round(len(xs) * b.dt, 3),
+            "end_stop": None if hit is None else ("x = 0" if xs[hit] <= 0.0 else f"x = {L:g} m"),
+            "end_stop_after": None if hit is None else round(hit * b.dt, 4),
+            "end_stop_speed": None if hit is None else round(max(vs[max(0, hit - 5):hit + 1]), 3)}
 
 
 def rows_for(cfg: Config, trial: Trial, where: str, records, since, written, dsp_safe, note: str) -> list[Row]:
@@ -278,6 +309,7 @@ def render(report: dict) -> str:
                        f"{'-' if applied is None else applied} | "
                        f"{a['max_error_mm'] if a.get('max_error_mm') is not None else '-'} | "
                        f"{a.get('overruns', '-')} | {', '.join(a.get('faults', [])) or '-'} | {a.get('note', '')} |")
+    out += after_safe_table(report["faults"])
     bus = report.get("bus_error")
     if bus:
         out += ["", f"The bus part did not complete: {bus}"]
@@ -286,6 +318,30 @@ def render(report: dict) -> str:
     out += ["", f"{len(rows) - len(short)} of {len(rows)} rows within their bounds"
             + (f"; not: {', '.join(short)}." if short else ".")]
     return "\n".join(out) + "\n"
+
+
+def after_safe_table(rows: list[dict]) -> list[str]:
+    seen: dict[str, dict] = {}
+    for r in rows:
+        if r.get("after_safe") and r["trial"] not in seen:
+            seen[r["trial"]] = {**r["after_safe"], "codes": [c["code"] for c in rows
+                                                           if c["trial"] == r["trial"] and c["where"] == r["where"]]}
+    if not seen:
+        return []
+    out = ["", "## The piston after the safe output (in process)", "",
+           f"From the first safe output for {AFTER_SAFE:g} s after the trial's own time (the drive stays "
+           "faulted or disabled), the emulated DSP's true position and speed. The safe output exhausts "
+           "one chamber through the valve at once and the other only as the regulator's set pressure "
+           "falls (its lag): what that chamber holds moves the piston, towards the end the safe valve "
+           "position exhausts away from. End stop: the first sample at an end of the stroke, and the "
+           "largest speed in the 5 ms before it. Reported, not bounded.", "",
+           "| trial | codes | x at the safe output [mm] | travel [mm] | peak speed [m/s] | end stop | after [ms] | at [m/s] | note |",
+           "|---|---|---:|---:|---:|---|---:|---:|---|"]
+    for name, a in seen.items():
+        speed = "-" if a["end_stop_speed"] is None else f"{a['end_stop_speed']:.2f}"
+        out.append(f"| {name} | {', '.join(map(str, a['codes']))} | {a['x_safe'] * 1e3:.1f} | {a['travel'] * 1e3:.1f} | "
+                   f"{a['v_peak']:.2f} | {a['end_stop'] or 'no'} | {_ms(a['end_stop_after'])} | {speed} | {a.get('note', '')} |")
+    return out
 
 
 def header(argv: list[str]) -> dict:

@@ -99,7 +99,8 @@ def one_run(condition: str, seconds: float, pw: Any, tmp: Path) -> dict:
     d = Path(tempfile.mkdtemp(prefix="psvl-", dir="/tmp"))
     sock = d / "s.sock"
     daemon = subprocess.Popen(PNEUSERVO + ["run", "--socket", str(sock), *CALM,
-                                             "--set", f"telemetry.directory={d}"], cwd=REPO,
+                                             "--set", f"telemetry.directory={d}", "--set", f"daemon.state_directory={d}"],
+                              cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     view = browser = hog = None
     try:

@@ -49,3 +49,22 @@ def test_a_trial_provokes_every_fault_code():
     from benchmarks.fault_trials import uncovered
 
     assert uncovered() == []
+
+
+def test_the_report_measures_where_the_safe_output_takes_the_piston():
+    """docs/daemon.md, "Fault levels": the safe output exhausts chamber 1 at once and chamber 2
+    through the regulator's lag. After the oscillation of a forced k1 (405, disable) chamber 2's
+    charge drives the piston into the chamber-1 end stop; after the overruns' quick stop (402,
+    stop) the piston was braked first and stays."""
+    from benchmarks.fault_trials import TRIALS
+    from benchmarks.faults import run_trial
+    from pneuservo.config.loader import load
+
+    cfg = load(None)
+    trials = {t.name: t for t in TRIALS}
+    osc = run_trial(cfg, trials["oscillation"])[0].extra["after_safe"]
+    assert osc["end_stop"] == "x = 0" and osc["travel"] == pytest.approx(osc["x_safe"], abs=1e-4), osc
+    assert osc["v_peak"] > 1.0 and 0 < osc["end_stop_speed"] <= osc["v_peak"], osc
+    stop = run_trial(cfg, trials["overruns"])[0].extra["after_safe"]
+    assert stop["end_stop"] is None and stop["travel"] < 1e-3, stop
+    assert 0 < stop["x_safe"] < cfg.simulator.nonlinear.cylinder.stroke

@@ -257,8 +257,8 @@ def daemon() -> Iterator[Path]:
         yield d
     finally:
         proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=30)
-        assert proc.returncode == 0
+        err = proc.communicate(timeout=30)[1]
+        assert proc.returncode == 0, f"the daemon (pid {proc.pid}) exited {proc.returncode}: {err[-3000:]}"
         assert not (d / "s.token").exists()  # the daemon removes its token when it stops
         shutil.rmtree(d, ignore_errors=True)
 
