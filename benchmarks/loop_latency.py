@@ -81,7 +81,8 @@ def hog(cpu: int, seconds: float) -> Iterator[subprocess.Popen]:
 
 
 def ratios(loop: dict[str, float], ref: dict[str, float]) -> dict[str, float]:
-    return {k: round(loop[k] / ref[k], 3) if ref[k] > 0 else math.inf for k in KEYS}
+    # 3 significant figures, not 3 decimals: a quiet loop against a stalled cyclictest is 0.027
+    return {k: float(f"{loop[k] / ref[k]:.3g}") if ref[k] > 0 else math.inf for k in KEYS}
 
 
 def compare(ref: dict[str, Any], loop: dict[str, Any]) -> dict[str, Any]:

@@ -130,6 +130,30 @@ def test_sigterm_during_motion_writes_the_safe_output_and_exits_0(rundir):
     assert rec[-2]["state"] == ENABLED and (rec["voltage"][enabled] > 0.0).any()
 
 
+def test_repeated_stop_signals_end_in_one_clean_stop(rundir):
+    """systemd sends SIGTERM to the whole group, a user presses Ctrl-C twice: the signals that
+    come while the stop runs, to its last line, change nothing (before, one that came after the
+    loop had put the default handlers back killed the process, exit -15, and lost its summary)."""
+    proc = start_run(rundir, "--enable", *CALM)
+    try:
+        wait_for(rundir, proc, lambda s: s.get("state") == "enabled")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+            try:
+                proc.send_signal(sig)
+            except ProcessLookupError:
+                break
+            time.sleep(0.002)
+    rc, out, err = finish(proc, timeout=60)
+    assert rc == 0, err[-3000:]
+    summary = last_json(out)
+    assert summary["reason"] == "SIGTERM" and summary["state"] == "disabled"
+    assert "pneuservo run: stopped after" in err
+
+
 def test_ctl_move_moves_the_piston_and_sighup_reloads(rundir):
     cfg = rundir / "rig.yaml"
     base = "safety: {overrun_max: 1000}\n"

@@ -59,7 +59,7 @@ def main(args: argparse.Namespace) -> int:
         return run_loop(cfg, duration=args.duration, realtime=not args.no_realtime, socket=args.socket,
                         enable=args.enable or args.trajectory is not None, trajectory=args.trajectory,
                         record=args.record, config_path=args.config, overrides=tuple(args.overrides),
-                        summary=summary)
+                        summary=summary, restore_signals=False)
     finally:
         if summary:  # the run's final figures, also when it stopped on an error
             summary["recording"] = recording

@@ -353,7 +353,7 @@ def _with_overrides(cfg: Config, realtime: bool, bus_override: dict | None, sock
 def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = True,
              bus_override: dict | None = None, socket: str | None = None, enable: bool = False,
              trajectory: str | None = None, record: str | None = None, config_path: str | None = None,
-             overrides: tuple[str, ...] = (), summary: dict | None = None) -> int:
+             overrides: tuple[str, ...] = (), summary: dict | None = None, restore_signals: bool = True) -> int:
     """Run the 1 kHz loop until SIGTERM/SIGINT or ``duration`` [s]; the exit code (0 clean).
 
     realtime: take the real-time measures and pace the loop by CLOCK_MONOTONIC; False runs
@@ -363,7 +363,11 @@ def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = Tru
     drive once the rig answers; trajectory: then start this spec; record: record the whole
     run to this file; config_path and overrides: what SIGHUP reloads. ``summary``, if given,
     is filled with the run's final figures (loop stats, CPU use, drive state, the rig's
-    last command, and on the in-process sim the DSP's outputs).
+    last command, and on the in-process sim the DSP's outputs). restore_signals=False (the
+    `run` command, which exits next) leaves SIGTERM, SIGINT and SIGHUP ignored after the stop
+    instead of putting the caller's handlers back: the rig is safe by then, and a further
+    signal (systemd's to the group, a second Ctrl-C) would otherwise end the process by the
+    default action while it prints its summary, as if it had died (exit -15).
     """
     from pneuservo.daemon import ipc, service
 
@@ -423,7 +427,8 @@ def run_loop(cfg: Config, *, duration: float | None = None, realtime: bool = Tru
         if loop_end is not None:
             _stop_service(loop_end, proc)
         for s, h in old.items():
-            signal.signal(s, h)
+            # SIG_IGN, not a handler: Python's finalisation puts the default back in place of its handlers
+            signal.signal(s, h if restore_signals else signal.SIG_IGN)
         notify.close()
         if lock is not None:
             os.close(lock)
