@@ -309,7 +309,6 @@ def render(report: dict) -> str:
                        f"{'-' if applied is None else applied} | "
                        f"{a['max_error_mm'] if a.get('max_error_mm') is not None else '-'} | "
                        f"{a.get('overruns', '-')} | {', '.join(a.get('faults', [])) or '-'} | {a.get('note', '')} |")
-    out += after_safe_table(report["faults"])
     bus = report.get("bus_error")
     if bus:
         out += ["", f"The bus part did not complete: {bus}"]
@@ -317,6 +316,7 @@ def render(report: dict) -> str:
     short = [f"{r['code']} {r['where']}" for r in rows if not r["ok"]]
     out += ["", f"{len(rows) - len(short)} of {len(rows)} rows within their bounds"
             + (f"; not: {', '.join(short)}." if short else ".")]
+    out += after_safe_table(report["faults"])
     return "\n".join(out) + "\n"
 
 
