@@ -31,8 +31,6 @@ import dataclasses
 import difflib
 import io
 import math
-import os
-import stat
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar, get_type_hints
@@ -40,6 +38,7 @@ from typing import ClassVar, get_type_hints
 from pneuservo.config.typed import BuildError, Invalid, build, spec
 from pneuservo.control.base import Reference
 from pneuservo.errors import CommandError
+from pneuservo.files import FileRefused, read_regular
 
 TWO_PI = 2.0 * math.pi
 MAX_DURATION = 1e6  # s: a longer move is a typo in its limits
@@ -209,38 +208,6 @@ class Move(Trajectory):
 
 
 MAX_PROFILE = 4 << 20  # bytes: a profile file beyond this is refused (~100k rows of t,x)
-_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-          (stat.S_ISDIR, "a directory"), (stat.S_ISSOCK, "a socket"))
-
-
-def read_regular(path: str, limit: int = MAX_PROFILE) -> str:
-    """The text of a regular file of at most ``limit`` bytes; Invalid('file') for anything
-    else. Checked before it is opened (opening a device can act on it), opened
-    O_NONBLOCK (a FIFO swapped in since never blocks the open) and checked again on the open
-    descriptor, so the service's single thread never waits on a writer that never comes."""
-    try:
-        st = os.stat(path)
-        if stat.S_ISREG(st.st_mode):
-            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
-            try:
-                st = os.fstat(fd)
-                if stat.S_ISREG(st.st_mode) and st.st_size <= limit:
-                    data = os.read(fd, limit + 1)
-                    if len(data) > limit:
-                        st = os.fstat(fd)  # it grew while we read
-            finally:
-                os.close(fd)
-    except OSError as exc:
-        raise Invalid("file", f"cannot read {path!r}: {exc.strerror or exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a regular file")
-        raise Invalid("file", f"{path!r} is {kind}: only a regular file is read")
-    if st.st_size > limit or len(data) > limit:
-        raise Invalid("file", f"{path!r} is larger than {limit} bytes")
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError:
-        raise Invalid("file", f"cannot read {path!r}: not UTF-8 text") from None
 
 
 def _read_profile(path: str) -> tuple[list[float], list[float]]:
@@ -249,7 +216,10 @@ def _read_profile(path: str) -> tuple[list[float], list[float]]:
     rights, and a refusal goes back to the client."""
     ts: list[float] = []
     xs: list[float] = []
-    text = read_regular(path)
+    try:
+        text = read_regular(path, MAX_PROFILE)
+    except FileRefused as exc:
+        raise Invalid("file", f"cannot read {path!r}: {exc}") from None
     try:
         for lineno, row in enumerate(csv.reader(io.StringIO(text, newline="")), 1):
             if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):

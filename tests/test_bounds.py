@@ -4,6 +4,7 @@ and the sensors, and the stability conditions at the loop period (refused unless
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import pytest
@@ -82,6 +83,16 @@ def test_reload_refuses_the_impossible_and_warns_on_forced_gains_and_changed_lim
         assert d.request("reload")["ok"]
         r = d.request("gains", {"kind": "dsc", "values": {"k2": 2000.0}, "force": True})
         assert r["ok"] and "k2 dt < 1" in r["result"]["unstable"]
+        # not a regular UTF-8 file: refused unread, and the service goes on answering
+        d.config.unlink()
+        os.mkfifo(d.config)  # a read would wait for a writer, and every client with it
+        r = d.request("reload")
+        assert not r["ok"] and r["error"].endswith(f"{d.config}: cannot read: it is a FIFO: only a regular file is read")
+        d.config.unlink()
+        d.config.write_bytes(b"safety: {x_min: 0.01}\n\xe9\n")
+        r = d.request("reload")
+        assert not r["ok"] and r["error"].endswith(f"{d.config}: cannot read: not UTF-8 text")
+        assert d.status()["state"] in ("disabled", "enabled")
     finally:
         logs = d.stop()
     events = [json.loads(line) for line in logs.splitlines() if line.startswith("{")]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -78,6 +79,24 @@ def test_missing_file_and_bad_override(tmp_path, capsys):
     assert "--set controller.kind: expected key.path=value" in capsys.readouterr().err
     assert main(["check-config", "--set", "controller.dsc.k1=-5"]) == 2
     assert "(with --set): controller.dsc.k1: must be > 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["fifo", "latin1", "device", "directory"])
+def test_a_config_that_is_not_a_regular_utf8_file_is_refused_unread(tmp_path, capsys, kind):
+    """A FIFO would block the read (in the daemon's service: every client, `ctl disable`
+    included, until somebody writes it); Latin-1 bytes were a traceback."""
+    path = {"fifo": tmp_path / "fifo.yaml", "latin1": tmp_path / "latin1.yaml", "device": Path("/dev/zero"),
+            "directory": tmp_path}[kind]
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "latin1":
+        path.write_bytes(b"safety: {x_min: 0.01}\n\xe9\n")
+    assert main(["check-config", str(path)]) == 2
+    err = capsys.readouterr().err
+    why = {"fifo": "it is a FIFO: only a regular file is read", "latin1": "not UTF-8 text",
+           "device": "it is a character device: only a regular file is read",
+           "directory": "it is a directory: only a regular file is read"}[kind]
+    assert err == f"pneuservo check-config: {path}: cannot read: {why}\n"
 
 
 def test_defaults_derive_the_worked_model():

@@ -11,9 +11,11 @@ import yaml
 from pneuservo.config.schema import Config
 from pneuservo.config.typed import BuildError, build
 from pneuservo.errors import ConfigError
+from pneuservo.files import FileRefused, read_regular
 
 T = TypeVar("T")
 
+MAX_CONFIG = 1 << 20  # bytes: a config or axis file beyond this is refused unread
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "data" / "default.yaml"
 
 
@@ -39,9 +41,9 @@ def parse_yaml(text: str) -> Any:
 def read_yaml(path: Path) -> Any:
     """Parse one YAML file, or raise a one-line ConfigError naming it."""
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        text = read_regular(path, MAX_CONFIG)
+    except FileRefused as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
     try:
         return parse_yaml(text)
     except yaml.YAMLError as exc:
