@@ -490,6 +490,24 @@ def test_apply_config_reloads_gains_and_limits_but_not_the_kind(bench):
     assert b.drive.state is S.ENABLED and b.drive.faults == []
 
 
+@pytest.mark.parametrize("x_min", [0.12, 0.25])
+def test_a_reload_that_narrows_the_end_positions_past_the_piston_stops_it_where_it_stands(bench, x_min):
+    """The end-position check (301, stop level) quick-stops the drive. The reference was
+    clipped into the new end positions from the old move's base instead, and the controller
+    drove the piston 70 mm at 2.25 m/s towards them before the stop disabled it."""
+    b = bench().enabled()
+    b.cmd("move", position=0.05)
+    b.run(3000, until=lambda o: o.motion_done)
+    b.run(300)
+    x0, i = b.dsp.plant.x, len(b.log)
+    b.drive.apply_config(replace_path(b.cfg, "safety.x_min", x_min))
+    b.run(1500, until=lambda o: o.state is S.DISABLED)
+    assert b.drive.state is S.DISABLED and b.drive.latched.code == F.END_POSITION
+    refs = [row[2] for row in b.log[i:]]
+    assert max(abs(r - x0) for r in refs) < 1e-3, max(refs)
+    assert abs(b.dsp.plant.x - x0) < 2e-3 and F.REFERENCE_CLIPPED not in [f.code for f in b.drive.faults]
+
+
 def test_fault_history_and_the_faults_command(bench):
     b = bench().enabled()
     b.inject(InjectKind.SILENCE, duration=0.05)

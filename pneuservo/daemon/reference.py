@@ -115,7 +115,8 @@ class ReferenceGenerator:
     stop at (D, J) that ends ``margin`` inside the end position ahead, planned from the
     reference's motion and the measured one (whichever would reach further), and then
     held there (``clipped`` is set for that cycle). As a backstop the reference is clipped at
-    the end positions (v, a, j zeroed).
+    the end positions (v, a, j zeroed), except in a stop, which runs down from its own motion,
+    and never past where it stood when the end positions last changed (``limits``).
     """
 
     def __init__(self, x_min: float, x_max: float, D: float, J: float, margin: float = 0.0) -> None:
@@ -137,7 +138,11 @@ class ReferenceGenerator:
         """End positions [m], the braking deceleration D [m/s^2] and jerk J [m/s^3], and how
         far inside the end positions [m] a braked stop ends."""
         self.x_min, self.x_max, self.D_brake, self.J_brake, self.margin = x_min, x_max, D, J, margin
-        self.lo, self.hi = min(x_min, self.base), max(x_max, self.base)
+        # Where the reference is (and began) stays allowed: end positions narrowed past it by a
+        # reload are the end-position check's to act on (a stop where it stands), not a clip's
+        # to pull it in (the controller then drove the piston to the new end position).
+        x = self.ref.x
+        self.lo, self.hi = min(x_min, self.base, x), max(x_max, self.base, x)
 
     def brake_refusal(self, base: float, v: float, dt: float) -> str:
         """Why a trajectory that runs on at v [m/s] from base [m] (a ramp: braked, not checked
@@ -185,10 +190,14 @@ class ReferenceGenerator:
                     self.xm == self.xm and self._near_limit(self.xm, self.vm, 0.0, dt))
                 if brake:
                     self.stop(self.D_brake, self.J_brake, then_hold=True)
-        elif mode is Mode.STOP and not self.finished:
-            self._stop_step(dt)
-            if self.finished and self.then_hold:
-                self.mode, self.base = Mode.HOLD, r.x
+        elif mode is Mode.STOP:
+            if not self.finished:
+                self._stop_step(dt)
+                if self.finished and self.then_hold:
+                    self.mode, self.base = Mode.HOLD, r.x
+            if self.mode is Mode.STOP:
+                self.clipped = False
+                return r  # a stop runs down from its own motion: never pulled in (see limits)
         x = r.x
         clip = x < self.lo or x > self.hi
         if clip:
