@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 
@@ -103,6 +105,16 @@ def test_gains_merge_over_the_current_config_and_its_root_checks():
     # over other current gains (the drive's live ones)
     live = validate_gains("dsc", {"k2": 50}, current=validate_gains("dsc", {"k1": 20}))
     assert (live.k1, live.k2) == (20.0, 50.0)
+    # a law's forced gains are that law's: another's gains are checked on their own (they were
+    # refused for MDSC's k1 dt >= 1)
+    forced = dataclasses.replace(CFG, controller=dataclasses.replace(
+        CFG.controller, mdsc=validate_gains("mdsc", {"k1": 1e6}, cfg=CFG, force=True)))
+    assert validate_gains("dsc", {"k1": 80}, cfg=forced).k1 == 80.0
+    assert validate_gains("pid", {"kp": 1.0}, cfg=forced).kp == 1.0
+    with pytest.raises(CommandError, match=r"^gains: controller.dsc: breaks the stability condition k1 dt < 1"):
+        validate_gains("dsc", {"k1": 2000}, cfg=forced)
+    with pytest.raises(CommandError, match=r"^gains: controller.mdsc: breaks the stability condition k1 dt < 1"):
+        validate_gains("mdsc", {"k2": 50}, cfg=forced)  # merged over the forced k1, unforced now
 
 
 def test_trajectory_is_parsed_in_the_service():

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from hal.config import RigConfig
 from pneuservo.axis import AxisModel
@@ -22,6 +22,8 @@ from pneuservo.estimator import EstimatorParams
 from pneuservo.model import unstable
 from pneuservo.plant.linear import Mismatch
 from pneuservo.plant.nonlinear import NonlinearParams
+
+CHECKED_LAWS = ("dsc", "mdsc")  # the laws with filters and checkable stability conditions
 from pneuservo.plant.sensors import SensorParams
 
 ControllerKind = Literal["pid", "dsc", "mdsc", "ffopid"]
@@ -82,18 +84,23 @@ class Config:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def check(self) -> None:
-        dt = self.loop.period
-        for kind in ("dsc", "mdsc"):
-            gains = getattr(self.controller, kind)
-            for name in ("tau2", "tau3"):
-                tau = getattr(gains, name)
-                if tau < 2 * dt * (1 - 1e-9):
-                    raise Invalid(f"controller.{kind}.{name}",
-                                  f"filter time constant {tau} s is below two sample periods ({2 * dt} s)")
-            why = unstable(kind, gains, dt)
-            if why and not self.controller.force:
-                raise Invalid(f"controller.{kind}", f"{why} (controller.force: true, or --force, to run it anyway)")
+        for kind in CHECKED_LAWS:
+            self.check_gains(kind)
         self._check_limits()
+
+    def check_gains(self, kind: str, gains: Any = None, force: bool | None = None) -> None:
+        """One law's gains (default: this config's) at the loop period: the filters' hard
+        limit, and the stability conditions unless forced (default: controller.force)."""
+        dt = self.loop.period
+        gains = getattr(self.controller, kind) if gains is None else gains
+        for name in ("tau2", "tau3"):
+            tau = getattr(gains, name)
+            if tau < 2 * dt * (1 - 1e-9):
+                raise Invalid(f"controller.{kind}.{name}",
+                              f"filter time constant {tau} s is below two sample periods ({2 * dt} s)")
+        why = unstable(kind, gains, dt)
+        if why and not (self.controller.force if force is None else force):
+            raise Invalid(f"controller.{kind}", f"{why} (controller.force: true, or --force, to run it anyway)")
 
     def stroke_and_supply(self) -> tuple[float, float, float]:
         """(stroke [m], supply [Pa abs], p_atm [Pa abs]) of the axis the limits are checked against."""

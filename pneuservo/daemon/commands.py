@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
 from pneuservo import trajectory
-from pneuservo.config.schema import Config, ControllerConfig, ControllerKind
+from pneuservo.config.schema import CHECKED_LAWS, Config, ControllerConfig, ControllerKind
 from pneuservo.config.typed import BuildError, Invalid, build, spec, to_dict
 from pneuservo.daemon.reference import Extent
 from pneuservo.errors import CommandError
@@ -122,30 +122,23 @@ def _gains_class(kind: str) -> type:
 def validate_gains(kind: str, values: Mapping[str, Any], current: Any = None,
                    cfg: Config | None = None, force: bool = False) -> Any:
     """The ``kind`` gains dataclass with ``values`` merged over ``current`` (default: cfg's,
-    else the defaults), built and checked like the config; with ``cfg``, the root checks
-    (filter time constants and the stability conditions at the loop period, the latter
-    skipped with ``force``) apply too. Raises CommandError."""
+    else the defaults), built and checked like the config; with ``cfg``, the law's root checks
+    (Config.check_gains: its filter time constants and its stability conditions at the loop
+    period, the latter skipped with ``force``) apply too. Raises CommandError."""
     if current is None:
         current = cfg.controller.gains(kind) if cfg is not None else _gains_class(kind)()
     try:
         gains = build(_gains_class(kind), {**to_dict(current), **dict(values)}, path=kind)
-        if cfg is not None:
-            # replace() runs no check(): the root's cross-section checks are run explicitly
-            controller = dataclasses.replace(cfg.controller, **{kind: gains},
-                                             force=cfg.controller.force or force)
-            _root_check(dataclasses.replace(cfg, controller=controller))
+        if cfg is not None and kind in CHECKED_LAWS:
+            # this law's only: another's gains, forced before, were accepted then (they refused every law's gains)
+            cfg.check_gains(kind, gains, force=cfg.controller.force or force)
+    except Invalid as exc:
+        raise CommandError(f"gains: {exc.key}: {exc.reason}") from None
     except BuildError as exc:
         raise CommandError(f"gains: {exc}") from None
     except (OverflowError, ValueError, TypeError, RecursionError) as exc:
         raise CommandError(f"gains: {kind}: {exc}") from None
     return gains
-
-
-def _root_check(cfg: Config) -> None:
-    try:
-        cfg.check()
-    except Invalid as exc:
-        raise BuildError(exc.key, exc.reason) from None
 
 
 def _build_args(name: str, schema: type, data: Any) -> Any:
