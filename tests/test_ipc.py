@@ -12,8 +12,10 @@ import os
 import pickle
 import time
 
+from pneuservo.config.loader import load
 from pneuservo.daemon import ipc
 from pneuservo.daemon.commands import Command, make_command
+from pneuservo.trajectory import MAX_PROFILE_ROWS
 
 N = 200
 
@@ -146,6 +148,34 @@ def test_poll_commands_takes_at_most_max_n_per_call():
     assert got == [4, 4, 2, 0]
     loop.close()
     service.close()
+
+
+def test_a_large_command_comes_over_several_polls_each_reading_a_bounded_share(tmp_path):
+    """A 100k-row profile (4 MB) was read in one poll and unpickled from lists of tuples: 27 ms
+    of one cycle. It now comes ipc.LOOP_READ at a time (benchmarks/profile_cost.py times it)."""
+    rows = MAX_PROFILE_ROWS
+    path = tmp_path / "long.csv"
+    path.write_text("".join(f"{k * 1e-3:.3f},{1e-4 * (k % 200):.4f}\n" for k in range(rows)))
+    cmd = make_command("trajectory", {"spec": f"profile:file={path}"}, load())
+    loop, service = ipc.make_channels(0)
+    try:
+        assert service.send_command(3, cmd)
+        polls, got = 0, []
+        while not got and polls < 200:
+            before = len(loop._cmd.buf)
+            service.flush()
+            got = loop.poll_commands()
+            polls += 1
+            assert len(loop._cmd.buf) - before <= ipc.LOOP_READ  # never more than a share a poll
+        frame = len(ipc._frame((3, cmd)))
+        assert got and polls >= frame // ipc.LOOP_READ, (polls, frame)
+        (req, back), = got
+        traj = back.args["trajectory"]
+        assert req == 3 and traj.sample(7.3).x == cmd.args["trajectory"].sample(7.3).x
+        assert frame <= 41 * rows  # 5 doubles a row (t and 4 coefficients), not 60k tuples
+    finally:
+        loop.close()
+        service.close()
 
 
 def test_a_service_that_fails_to_start_is_reported_with_its_reason():

@@ -142,9 +142,8 @@ def test_profile_derivatives(n: int, seed: int, frac: float) -> None:
     rng = np.random.default_rng(seed)
     ts = np.cumsum(rng.uniform(0.05, 0.3, n)).tolist()
     xs = rng.uniform(-0.1, 0.1, n).tolist()
-    c = clamped_spline(ts, xs)
-    prof = Profile.__new__(Profile)  # the spline without a file: same fields __post_init__ sets
-    prof._t, prof._c, prof._end = ts, c, xs[-1]
+    prof = Profile.__new__(Profile)  # the spline without a file
+    prof.fit(ts, xs)
     t = ts[0] + frac * (ts[-1] - ts[0])
     if min(abs(t - tk) for tk in ts) < 10 * H:
         return
@@ -160,6 +159,7 @@ def test_profile_derivatives(n: int, seed: int, frac: float) -> None:
 
 @pytest.mark.parametrize("content, reason", [
     ("t,x\n0,0\n", "at least 2 rows"),
+    ("".join(f"{k},0\n" for k in range(100_001)), "100001 rows of t,x, more than the 100000 taken"),
     ("t,x\n0,0\n0.1\n", "expected 2 columns"),
     ("t,x\n0,0\n0.1,abc\n", "not a number"),
     ("0,0\n0.2,1\n0.1,2\n", "must increase strictly"),

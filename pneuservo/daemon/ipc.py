@@ -37,7 +37,10 @@ MAX_FRAME = 16 << 20  # bytes: a length beyond this is a corrupt stream, not a m
 PIPE_SIZE = 1 << 20  # asked of the kernel (F_SETPIPE_SZ); the default 64 KiB if refused
 F_SETPIPE_SZ = 1031  # Linux fcntl
 LOOP_PENDING = 256 << 10  # bytes the loop may hold back per pipe before it drops
-SERVICE_PENDING = 4 << 20  # bytes of commands the service may queue for a busy loop
+# bytes of commands the loop reads in one cycle: a profile's megabytes come over several
+# (100k rows: 4 MB in 16 cycles), never all in one
+LOOP_READ = 256 << 10
+SERVICE_PENDING = 8 << 20  # bytes of commands the service may queue for a busy loop (a 100k-row profile: 4 MB)
 HELLO = -1  # request id of the service's start-up report (never a client's: those are >= 1)
 
 
@@ -119,23 +122,28 @@ class _Receiver:
         self.eof = False
         _set_nonblocking(fd)
 
-    def fill(self) -> None:
+    def fill(self, max_bytes: int = 1 << 30) -> None:
+        """Read what the pipe holds, at most about ``max_bytes``, and append it to the buffer
+        once (64 KiB appends to a growing buffer cost a 4 MB profile 5 ms of reallocation)."""
         if self.eof or self.fd < 0:
             return
-        while True:
+        chunks = []
+        for _ in range(max(1, max_bytes >> 16)):
             try:
                 chunk = os.read(self.fd, 1 << 16)
             except BlockingIOError:
-                return
+                break
             except OSError:
                 self.eof = True
-                return
+                break
             if not chunk:
                 self.eof = True
-                return
-            self.buf += chunk
+                break
+            chunks.append(chunk)
             if len(chunk) < 1 << 16:
-                return
+                break
+        if chunks:
+            self.buf += chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
     def complete(self) -> bool:
         """A whole frame is buffered."""
@@ -154,12 +162,12 @@ class _Receiver:
             end = HEADER.size + n
             if len(buf) < end:
                 return
-            data = bytes(buf[HEADER.size:end])
-            del buf[:end]
-            try:
-                out.append(pickle.loads(data))  # noqa: S301 - our own process's pickles
+            try:  # from the buffer itself: a profile's megabytes are not copied twice first
+                with memoryview(buf) as view, view[HEADER.size:end] as data:
+                    out.append(pickle.loads(data))  # noqa: S301 - our own process's pickles
             except Exception:  # junk must never stop the reader
                 self.bad += 1
+            del buf[:end]
 
     def close(self) -> None:
         if self.fd >= 0:
@@ -206,7 +214,7 @@ class LoopEnd:
         if not self._cmd.complete():
             if self._cmd.eof or not self._poll.poll(0):
                 return []
-            self._cmd.fill()
+            self._cmd.fill(LOOP_READ)
         out: list = []
         self._cmd.frames(out, max_n)
         good = []
