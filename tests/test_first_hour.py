@@ -111,6 +111,12 @@ def test_run_record_refusals_come_before_the_rig(tmp_path):
             "pneuservo run: --record /etc/run.npy: outside telemetry.directory (recordings): "
             "a recording path is relative to it and stays inside it")
     assert not (tmp_path / "recordings").exists()  # a refused run creates nothing
+    # a telemetry.directory that cannot be created: refused here, not claimed in the summary
+    # after the service failed to create it
+    (tmp_path / "afile").write_text("")
+    refused(cli("run", "--duration", "1", "--set", "telemetry.directory=afile/rec", "--record", "run.npy",
+                cwd=tmp_path),
+            "pneuservo run: --record run.npy: cannot create telemetry.directory afile/rec: Not a directory")
 
 
 def test_run_ends_with_a_summary_and_strict_json(tmp_path):

@@ -15,6 +15,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 
 from pneuservo.cli.busargs import add_bus_arguments, apply_bus_arguments
 from pneuservo.cli.main import add_config_arguments, finite
@@ -53,6 +54,12 @@ def main(args: argparse.Namespace) -> int:
             target, create = recording_target(cfg.telemetry.directory, args.record, "")
         except ValueError as exc:
             raise CommandError(f"--record {exc}") from None
+        if create:  # here, not in the service after the rig opened: a directory that cannot be is a refusal
+            try:
+                Path(cfg.telemetry.directory).mkdir(parents=True)
+            except OSError as exc:
+                raise CommandError(f"--record {args.record}: cannot create telemetry.directory "
+                                   f"{cfg.telemetry.directory}: {exc.strerror or exc}") from None
         recording = {"path": str(target), "created": cfg.telemetry.directory if create else None}
     summary: dict = {}
     try:
