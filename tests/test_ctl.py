@@ -47,6 +47,10 @@ def test_enable_and_move_with_wait(capsys, daemon):
     code, out, err = run(capsys, daemon, "move", "0.1", "--vmax", "0.3", "--tolerance", "0.002", "--wait")
     assert code == 0, err
     assert out.splitlines()[-1] == "motion complete"
+    # what it prints is the status that showed the move done, not the reply from its start
+    assert "motion_done: True" in out.splitlines() and "mode: move" in out.splitlines(), out
+    x = next(float(line.split()[1]) for line in out.splitlines() if line.startswith("x: "))
+    assert abs(x - 0.1) < 0.002, out
     assert abs(daemon.status()["x"] - 0.1) < 0.002
     assert run(capsys, daemon, "disable")[0] == 0
 

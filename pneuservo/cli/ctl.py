@@ -5,7 +5,7 @@ the config; replies are shown with their units (--human: mm, bar and ms). The da
 validates every request; a refusal prints its one-line reason and exits 1. Exit 2 if the
 daemon cannot be reached. --json prints the daemon's raw reply. move --wait returns once
 the reference has finished and the piston has stayed within --tolerance of the target
-for --dwell.
+for --dwell, and prints the status that showed it (not the reply from the move's start).
 """
 
 from __future__ import annotations
@@ -198,24 +198,25 @@ def render(result: Any, indent: str = "", human: bool = False, section: str = ""
     return lines
 
 
-def wait_motion(client: Client, timeout: float) -> tuple[bool, str]:
-    """Poll status until the move is complete; (done, reason it is not). Only a status the
-    loop published after the move's reply counts (the service caches it, 10 Hz)."""
+def wait_motion(client: Client, timeout: float) -> tuple[bool, str, tuple[dict, bytes] | None]:
+    """Poll status until the move is complete; (done, reason it is not, the status reply and
+    its line that showed it). Only a status the loop published after the move's reply counts
+    (the service caches it, 10 Hz)."""
     since = time.monotonic()
     deadline = since + timeout
     while time.monotonic() < deadline:
-        reply, _ = client.request("status")
+        reply, line = client.request("status")
         if not reply.get("ok"):
-            return False, reply.get("error", "status refused")
+            return False, reply.get("error", "status refused"), None
         st = reply.get("result") or {}
         age = st.get("age")
         if isinstance(age, (int, float)) and time.monotonic() - age >= since + FRESH_AFTER:
             if st.get("motion_done"):
-                return True, ""
+                return True, "", (reply, line)
             if st.get("state") != "enabled":
-                return False, f"move: drive is {st.get('state')} ({st.get('fault_message') or 'no fault'})"
+                return False, f"move: drive is {st.get('state')} ({st.get('fault_message') or 'no fault'})", None
         time.sleep(WAIT_POLL)
-    return False, f"move: not complete within {timeout:g} s"
+    return False, f"move: not complete within {timeout:g} s", None
 
 
 def main(args: argparse.Namespace) -> int:
@@ -237,15 +238,16 @@ def _run(client: Client, args: argparse.Namespace) -> int:
             sys.stdout.write(line.decode(errors="replace"))
         print(f"pneuservo ctl: {reply.get('error') or 'refused'}", file=sys.stderr)
         return 1
+    if args.cmd == "move" and args.wait:  # what is printed is the status that showed the move done
+        done, why, final = wait_motion(client, args.wait_timeout)
+        if not done:
+            print(f"pneuservo ctl: {why}", file=sys.stderr)
+            return 1
+        reply, line = final
     if args.json:
         sys.stdout.write(line.decode(errors="replace"))
     else:
         print("\n".join(render(reply.get("result") or {"ok": True}, human=args.human)))
-    if args.cmd == "move" and args.wait:
-        done, why = wait_motion(client, args.wait_timeout)
-        if not done:
-            print(f"pneuservo ctl: {why}", file=sys.stderr)
-            return 1
-        if not args.json:
+        if args.cmd == "move" and args.wait:
             print("motion complete")
     return 0

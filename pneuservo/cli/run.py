@@ -68,7 +68,9 @@ def main(args: argparse.Namespace) -> int:
                         record=args.record, config_path=args.config, overrides=tuple(args.overrides),
                         summary=summary, restore_signals=False)
     finally:
-        if summary:  # the run's final figures, also when it stopped on an error
+        # the run's final figures, also when it stopped on an error; none when the loop never
+        # ran (the service could not start: its one line says why, the rig was made safe)
+        if "reason" in summary:
             summary["recording"] = recording
             print(json.dumps(jsonable(summary)), flush=True)  # all of them, one JSON line on stdout
             print(human(summary), file=sys.stderr, flush=True)  # the few a user reads
