@@ -143,6 +143,7 @@ def test_init_then_disabled_with_safe_output(bench):
     assert b.drive.state is S.INIT
     out = b.run(1)
     assert out.state is S.DISABLED and not out.active and out.u == 0.0
+    assert out.valve == (1 if b.cfg.rig.valve.safe == "A" else -1)  # the safe position, not the law's last
     b.run(200)
     assert b.dsp.state == DspState.SAFE and b.drive.faults == []
     assert out.x_ref == pytest.approx(b.rig.sample.x)  # disabled: the reference follows the piston

@@ -329,6 +329,14 @@ def test_a_foreign_host_or_origin_is_refused(view):
     assert request(view, "OPTIONS", "/api/command")[0] == 405  # no CORS preflight is ever granted
     code, _, data = request(view, "POST", "/api/command", b"x" * (MAX_BODY + 1), {TOKEN_HEADER: tok})
     assert code == 413 and b"request too long" in data
+    # the refusals of http.server itself come as the view's own, one line of JSON
+    code, headers, data = request(view, "TRACE", "/api/command")
+    assert code == 501 and headers["Content-Type"] == "application/json", data
+    assert json.loads(data) == {"id": None, "ok": False, "error": "Unsupported method ('TRACE')"}
+    code, headers, data = request(view, "HEAD", "/api/status")
+    assert code == 501 and data == b"" and headers["Content-Type"] == "application/json"  # a HEAD reply has no body
+    code, _, data = request(view, "POST", "/api/command", b"{}", {TOKEN_HEADER: tok, "Content-Length": "-5"})
+    assert code == 400 and json.loads(data)["error"] == "Content-Length -5: must be >= 0"
 
 
 def daemon_token(view: ViewServer) -> Path:

@@ -105,7 +105,7 @@ class DriveOutput:
     state: DriveState = DriveState.INIT
     fault: int = 0
     motion_done: bool = False
-    valve: int = 0  # the valve position the control path chose: +1 A, -1 B
+    valve: int = 0  # the valve position the control path chose (the safe one when not driving): +1 A, -1 B
     valve_switchings: int = 0  # since start-up
     # MDSC's estimates (NaN under another controller): th^, d0^, beta^, D^ (control.md section 4)
     th1: float = math.nan
@@ -157,6 +157,7 @@ class Drive:
         self._hb_t = math.nan
         vc = cfg.rig.valve
         self.valve = ValveSelector(vc.hysteresis, Valve.A, vc.dwell)  # control.md section 1
+        self._safe_valve = Valve[vc.safe]
         self._follow_estimator()
         self.holding = Holding(vc.hold_band, cfg.drive.dwell)
         self._sw0, self._t_enable = 0, math.nan  # switchings and time at enable, for the status's rate
@@ -258,7 +259,8 @@ class Drive:
         o.x1, o.x2, o.x3 = self.x1, self.x2, self.x3
         o.fault = int(self.latched.code) if self.latched is not None else 0
         o.motion_done = active and self._motion_done()
-        o.valve = 1 if self.valve.valve == _VALVE_A else -1
+        # not driving, the rig's valve is at its safe position, whatever the control path chose last
+        o.valve = 1 if (self.valve.valve if active else self._safe_valve) == _VALVE_A else -1
         o.valve_switchings = self.valve.switchings
         self._show_estimates()
         return o

@@ -65,7 +65,7 @@ DRIVE: tuple[tuple[str, Getter, str], ...] = (
     ("beta", "out.beta", NUM),
     ("D", "out.D", NUM),
     ("s", "mass_scale", NUM),  # the pressure estimate's mass scale (docs/control.md section 5; NaN while unmeasured)
-    # the control path's valve (pneuservo.actuation): +1 A, -1 B; switchings since start-up
+    # the control path's valve (pneuservo.actuation; its safe position when not driving): +1 A, -1 B; switchings since start-up
     ("valve", "out.valve", INT),
     ("valve_switchings", "out.valve_switchings", INT),
     ("valve_switchings_per_s", None, "rate"),  # from the next three, by switching_rate()

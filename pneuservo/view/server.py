@@ -137,6 +137,20 @@ class Handler(BaseHTTPRequestHandler):
         self._headers(code, "application/json", len(body))
         self.wfile.write(body)
 
+    def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
+        """The base class's own refusals (an unknown method such as HEAD or TRACE: 501; a bad
+        request line: 400; headers too long: 431) as the view's other errors are: one line of
+        JSON, not an HTML page."""
+        self.close_connection = True
+        try:
+            phrase = HTTPStatus(code).phrase
+        except ValueError:
+            phrase = "error"
+        body = dumps({"id": None, "ok": False, "error": (message or phrase)[:200]}).encode()
+        self._headers(code, "application/json", len(body))
+        if getattr(self, "command", "") != "HEAD" and code >= 200 and code not in (204, 304):
+            self.wfile.write(body)
+
     def refuse(self, code: int, error: str, req_id: Any = None, close: bool = False) -> None:
         if close:
             self.close_connection = True
@@ -287,7 +301,10 @@ class Handler(BaseHTTPRequestHandler):
         except ValueError:
             self.refuse(HTTPStatus.LENGTH_REQUIRED, "Content-Length required", close=True)
             return None
-        if not 0 <= length <= MAX_BODY:
+        if length < 0:
+            self.refuse(HTTPStatus.BAD_REQUEST, f"Content-Length {length}: must be >= 0", close=True)
+            return None
+        if length > MAX_BODY:
             self.refuse(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"request too long: more than {MAX_BODY} bytes",
                         close=True)
             return None
