@@ -73,6 +73,8 @@ def test_gains_take_yaml_values_and_apply(capsys, daemon):
     assert "kind: mdsc" in out
     code, _, err = run(capsys, daemon, "gains", "mdsc", "k1")
     assert (code, err) == (2, "pneuservo ctl: gains: expected NAME=VALUE, got 'k1'\n")
+    code, _, err = run(capsys, daemon, "gains", "mdsc", "k1=1", "k1=2")
+    assert (code, err) == (2, "pneuservo ctl: gains: k1 given twice\n")
 
 
 def test_controller_switch_is_answered_with_the_new_status(capsys, daemon):

@@ -106,6 +106,8 @@ def parse_values(items: list[str]) -> dict[str, Any]:
         key, eq, raw = item.partition("=")
         if not eq or not key.strip():
             raise CommandError(f"gains: expected NAME=VALUE, got {item!r}")
+        if key.strip() in values:  # as trajectory specs refuse theirs: which one was meant?
+            raise CommandError(f"gains: {key.strip()} given twice")
         try:
             values[key.strip()] = parse_yaml(raw)
         except Exception:  # noqa: BLE001 - yaml's errors: one line is enough
