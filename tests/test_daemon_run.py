@@ -165,7 +165,8 @@ def test_ctl_move_moves_the_piston_and_sighup_reloads(rundir):
         target = x0 + 0.06
         reply = ctl(rundir, "move", f"{target}", "--tolerance", "0.002", "--dwell", "0.05", "--wait",
                     "--wait-timeout", "20")
-        assert reply["ok"] and reply["result"]["motion_done"] is False  # the move's reply: it has just begun
+        # --wait prints the status that showed the move done, not the move's reply from its start
+        assert reply["ok"] and reply["result"]["motion_done"] is True and reply["result"]["target"] == target
         st = ctl(rundir, "status")["result"]  # --wait returned: the motion is done now, not later
         assert st["motion_done"] and st["mode"] == "move" and st["target"] == target
         assert st["x"] == pytest.approx(target, abs=0.002) and st["rig"]["x"] == pytest.approx(target, abs=0.002)
