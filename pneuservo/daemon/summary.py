@@ -107,8 +107,8 @@ def _faults(f: dict) -> str:
 @line
 def _recording(f: dict) -> str:
     rec = f.get("recording")
-    if not rec:
-        return "  recording: none"
+    if not rec:  # the loop never hears of ctl record's files: the service logs them (record_stop)
+        return "  recording: none from --record"
     created = f" (created {rec['created']})" if rec.get("created") else ""
     return f"  recording: {rec['path']}{created}"
 
