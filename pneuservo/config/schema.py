@@ -22,9 +22,9 @@ from pneuservo.estimator import EstimatorParams
 from pneuservo.model import unstable
 from pneuservo.plant.linear import Mismatch
 from pneuservo.plant.nonlinear import NonlinearParams
+from pneuservo.plant.sensors import SensorParams
 
 CHECKED_LAWS = ("dsc", "mdsc")  # the laws with filters and checkable stability conditions
-from pneuservo.plant.sensors import SensorParams
 
 ControllerKind = Literal["pid", "dsc", "mdsc", "ffopid"]
 

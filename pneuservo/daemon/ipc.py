@@ -143,7 +143,7 @@ class _Receiver:
             if len(chunk) < 1 << 16:
                 break
         if chunks:
-            self.buf += chunks[0] if len(chunks) == 1 else b"".join(chunks)
+            self.buf += b"".join(chunks)  # one chunk: joined without a copy
 
     def complete(self) -> bool:
         """A whole frame is buffered."""

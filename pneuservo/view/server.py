@@ -135,21 +135,18 @@ class Handler(BaseHTTPRequestHandler):
     def send_json(self, code: int, obj: Any) -> None:
         body = dumps(obj).encode()
         self._headers(code, "application/json", len(body))
-        self.wfile.write(body)
+        if getattr(self, "command", "") != "HEAD":  # a HEAD reply has no body
+            self.wfile.write(body)
 
     def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
         """The base class's own refusals (an unknown method such as HEAD or TRACE: 501; a bad
         request line: 400; headers too long: 431) as the view's other errors are: one line of
         JSON, not an HTML page."""
-        self.close_connection = True
         try:
             phrase = HTTPStatus(code).phrase
         except ValueError:
             phrase = "error"
-        body = dumps({"id": None, "ok": False, "error": (message or phrase)[:200]}).encode()
-        self._headers(code, "application/json", len(body))
-        if getattr(self, "command", "") != "HEAD" and code >= 200 and code not in (204, 304):
-            self.wfile.write(body)
+        self.refuse(code, (message or phrase)[:200], close=True)
 
     def refuse(self, code: int, error: str, req_id: Any = None, close: bool = False) -> None:
         if close:
